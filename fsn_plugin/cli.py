@@ -1,0 +1,148 @@
+"""The ``fsn`` command: run the protocol, the demo, generate scenes, prepare caches, list plugins, benchmark."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from importlib import resources
+from pathlib import Path
+
+from fsn_plugin.config import ConfigError
+from fsn_plugin.data.scene import DataError
+from fsn_plugin.io import CheckpointError
+from fsn_plugin.plugins import PluginError
+
+USER_ERRORS = (ConfigError, DataError, PluginError, CheckpointError)
+DEMO_SCENES = {"train": 1500, "val": 300}
+
+
+def _run(config_source, overrides, quiet: bool) -> dict:
+    from fsn_plugin.config import load_config
+    from fsn_plugin.protocol.runner import Protocol
+
+    config = load_config(config_source, overrides)
+    protocol = Protocol(config, quiet=quiet)
+    results = protocol.run()
+    print((protocol.run_dir / "table1.md").read_text())
+    print(f"report: {protocol.run_dir}/ (table1.md, table2.md, metrics.csv, manifest.json, figures)")
+    return results
+
+
+def cmd_run(args) -> None:
+    _run(args.config, args.override, args.quiet)
+
+
+def cmd_demo(args) -> None:
+    from fsn_plugin.data.synthetic import generate_dataset
+
+    data = Path(args.data)
+    if not (data / "val" / "data" / f"{sum(DEMO_SCENES.values()) - 1}.csv").exists():
+        began = time.perf_counter()
+        generate_dataset(data, DEMO_SCENES["train"], DEMO_SCENES["val"], seed=0)
+        print(f"generated {sum(DEMO_SCENES.values())} scenes in {data} ({time.perf_counter() - began:.1f} s)")
+    config = resources.files("fsn_example") / "configs" / "demo.yaml"
+    overrides = [f"data.{split}={data / split / 'data'}" for split in ("train", "val")]
+    overrides += [f"data.map_dir={data / 'map_files'}", *args.override]
+    _run(Path(str(config)), overrides, args.quiet)
+
+
+def cmd_generate(args) -> None:
+    from fsn_plugin.data.synthetic import generate_dataset
+
+    began = time.perf_counter()
+    counts = generate_dataset(args.out, args.train, args.val, seed=args.seed, workers=args.workers)
+    seconds = time.perf_counter() - began
+    total = sum(counts.values())
+    print(f"wrote {total} scenes ({counts['train']} train, {counts['val']} val) to {args.out} "
+          f"in {seconds:.2f} s: {total / seconds:.0f} scenes/s")
+
+
+def cmd_plugins(args) -> None:
+    from fsn_plugin.plugins import get_registry
+
+    registry = get_registry()
+    print("adapters:")
+    for item in registry.adapters.values():
+        print(f"  {item.name:14s} from {item.source}")
+    print("scores:")
+    for item in registry.scores.values():
+        print(f"  {item.name:14s} from {item.source}")
+    for label, error in registry.broken:
+        print(f"broken entry point (skipped): {label}: {error}")
+
+
+def cmd_prepare(args) -> None:
+    from fsn_plugin.data.cache import make_reader, prepare
+
+    options = {"map_dir": args.map_dir} if args.map_dir else {}
+    reader = make_reader(args.format, **options)
+    prepare(reader, reader.files(args.input), args.out, workers=args.workers, lenient=args.lenient,
+            progress=not args.quiet)
+
+
+def cmd_bench(args) -> None:
+    from fsn_plugin import bench
+
+    bench.run(args.what, args)
+
+
+def parser() -> argparse.ArgumentParser:
+    top = argparse.ArgumentParser(prog="fsn", description=__doc__)
+    sub = top.add_subparsers(dest="command", required=True)
+
+    def with_overrides(p):
+        p.add_argument("-o", "--override", action="append", default=[], metavar="KEY=VALUE",
+                       help="set a config key, e.g. -o train.epochs=2 (repeatable)")
+        p.add_argument("--quiet", action="store_true", help="no progress bars or stage logs")
+
+    p = sub.add_parser("run", help="run the paper's protocol for a config")
+    p.add_argument("config", type=Path)
+    with_overrides(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("demo", help="generate scenes and run the protocol with the example backbone")
+    p.add_argument("--data", default="runs/demo-data", help="where the generated scenes go")
+    with_overrides(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("generate", help="write synthetic scenes in the Argoverse 1 formats")
+    p.add_argument("out", type=Path)
+    p.add_argument("--train", type=int, default=2000)
+    p.add_argument("--val", type=int, default=400)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=None)
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("plugins", help="list the adapters and scores found, and from where")
+    p.set_defaults(func=cmd_plugins)
+
+    data = sub.add_parser("data", help="data commands").add_subparsers(dest="data_command", required=True)
+    p = data.add_parser("prepare", help="read a split into a scene cache")
+    p.add_argument("--format", required=True, choices=["argoverse1", "argoverse2", "interaction"])
+    p.add_argument("--input", required=True, type=Path, help="the split's folder")
+    p.add_argument("--map-dir", type=Path, help="maps (Argoverse 1: vector-map XML or centerline npz)")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--lenient", action="store_true", help="skip and count bad records instead of stopping")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_prepare)
+
+    p = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
+    p.add_argument("what", choices=["frechet", "data"])
+    p.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
+    p.set_defaults(func=cmd_bench)
+    return top
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        args.func(args)
+    except USER_ERRORS as error:
+        print(f"fsn: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,183 @@
+"""The public contract of fsn-plugin: every hook a plugin may implement.
+
+Two kinds of plugin meet here.
+
+- **Registration plugins** are found through the ``fsn_plugin`` entry-point group (the bundled
+  adapters are found exactly so) and answer ``fsn_register_adapters`` / ``fsn_register_scores``.
+- **Adapters** teach the toolkit one backbone. Each wrapped model gets its own plugin manager holding
+  its adapter, so every adapter hook has exactly one implementer there and is ``firstresult``: the
+  call stops at the first non-None result. ``docs/hooks.md`` documents each hook with an example.
+
+Tensors follow the shapes named in each docstring: N agents of a batch, K modes, F or f future steps.
+"""
+from __future__ import annotations
+
+import pluggy
+
+PROJECT = "fsn_plugin"
+hookspec = pluggy.HookspecMarker(PROJECT)
+hookimpl = pluggy.HookimplMarker(PROJECT)
+
+
+# ---------------------------------------------------------------- registration hooks
+
+
+@hookspec
+def fsn_register_adapters(register):
+    """Register adapters by name.
+
+    Args:
+        register: ``register(name, factory)``; ``factory()`` returns an adapter object (a class
+            whose instances implement the adapter hooks below works).
+    """
+
+
+@hookspec
+def fsn_register_scores(register):
+    """Register horizon scores by name (used for labels and the Table 2 ablation).
+
+    Args:
+        register: ``register(name, fn)`` with ``fn(pred [..., T, 2], gt [..., T, 2],
+            gt_mask [..., T] | None, horizons) -> [..., H]`` distances in metres, entry h comparing
+            the first ``horizons[h]`` steps.
+    """
+
+
+# ---------------------------------------------------------------- adapter hooks: retrofit
+
+
+@hookspec(firstresult=True)
+def fsn_spec(model):
+    """Say where FSN plugs into ``model``.
+
+    Args:
+        model: the backbone (an ``nn.Module``).
+
+    Returns:
+        :class:`fsn_plugin.types.AdapterSpec`: the latent and decoder submodules, the feature module
+        inside a decoder, and D, F, K.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_build_decoder(model, horizon):
+    """Build the backbone's own decoder for ``horizon`` output steps (one sub-decoder of the bank).
+
+    Args:
+        model: the backbone; its decoder's configuration (widths, modes) is read from it.
+        horizon: output steps f of the new decoder.
+
+    Returns:
+        A fresh ``nn.Module`` that takes the same call as the backbone's decoder and returns the
+        backbone's decoder output with f steps.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_select_agents(model, call, index):
+    """Cut a decoder call down to some agents.
+
+    Args:
+        model: the backbone.
+        call: :class:`fsn_plugin.types.DecoderCall` captured from the backbone's decoder.
+        index: [n] long, the agents to keep, in this order.
+
+    Returns:
+        A :class:`~fsn_plugin.types.DecoderCall` for those n agents.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_prediction(model, batch, output, index):
+    """Turn a decoder output into a :class:`~fsn_plugin.types.Prediction` in the target frame.
+
+    Args:
+        model: the backbone.
+        batch: the backbone's input batch.
+        output: what a decoder returned for the agents ``index``.
+        index: [n] long, the agents of ``output``.
+
+    Returns:
+        Prediction with ``traj`` [n, K, f, 2] in the frame of ``fsn_targets`` and ``logits`` [n, K].
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_targets(model, batch):
+    """The ground truth of a batch.
+
+    Args:
+        model: the backbone.
+        batch: the backbone's input batch.
+
+    Returns:
+        :class:`fsn_plugin.types.Target` over all N agents of the batch, in the frame of
+        ``fsn_prediction``.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_loss(model, batch, output, index, horizon):
+    """The backbone's own training loss on a decoder output.
+
+    Args:
+        model: the backbone.
+        batch: the backbone's input batch.
+        output: a decoder output for the agents ``index``.
+        index: [n] long, the agents of ``output``.
+        horizon: f, the output's steps; the loss compares with the first f future steps.
+
+    Returns:
+        ``{"reg": scalar, "cls": scalar}``, the regression and classification terms (HiVT: Laplace NLL
+        and soft-target cross-entropy).
+    """
+
+
+# ---------------------------------------------------------------- adapter hooks: the protocol
+
+
+@hookspec(firstresult=True)
+def fsn_model_options():
+    """The backbone's options and their defaults; a config's ``model:`` section may set only these.
+
+    Returns:
+        dict of option name -> default value.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_build_model(options, horizon):
+    """Build a fresh backbone (the IT and IR baselines are trained from these).
+
+    Args:
+        options: the model options (defaults from ``fsn_model_options`` updated by the config).
+        horizon: output steps of its decoder.
+
+    Returns:
+        An ``nn.Module``.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_transform(scene, options):
+    """Turn one scene of a data reader into one input sample of the backbone.
+
+    Args:
+        scene: :class:`fsn_plugin.data.scene.Scene`.
+        options: the model options.
+
+    Returns:
+        A sample that ``fsn_collate`` batches.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_collate(samples):
+    """Batch samples of ``fsn_transform``; agents of sample i follow those of sample i-1.
+
+    Args:
+        samples: list of samples.
+
+    Returns:
+        The backbone's batch (anything with ``.to(device)``, or tuples/dicts of such).
+    """

@@ -1,0 +1,171 @@
+"""Input checking and layout shared by the curve distances (exact, soft, FDK).
+
+Every distance takes two batches of curves ``x`` [..., n, d] and ``y`` [..., m, d] whose leading
+dimensions broadcast, and optional validity masks ``x_mask`` [..., n] / ``y_mask`` [..., m]. A masked
+step is removed from its curve (the distance is between the curves of the valid points, in order), so
+curves of different valid lengths share one padded tensor. Masked steps may hold NaN.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class CurvePairs:
+    """A flat batch of B curve pairs with the valid points moved to the front.
+
+    Attributes:
+        x: [B, n, d] first curves, valid points first, padding zero-filled.
+        y: [B, m, d] second curves, likewise.
+        x_count: [B, n] number of valid points of ``x`` among its first t+1 steps (cumulative).
+        y_count: [B, m] likewise for ``y``.
+        batch_shape: the broadcast leading shape, to reshape flat results back.
+    """
+
+    x: Tensor
+    y: Tensor
+    x_count: Tensor
+    y_count: Tensor
+    batch_shape: torch.Size
+
+    @property
+    def x_len(self) -> Tensor:
+        """[B] valid points of each ``x``."""
+        return self.x_count[:, -1]
+
+    @property
+    def y_len(self) -> Tensor:
+        """[B] valid points of each ``y``."""
+        return self.y_count[:, -1]
+
+
+def _check_curve(name: str, curve: Tensor) -> None:
+    if not isinstance(curve, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(curve).__name__}")
+    if not curve.is_floating_point():
+        raise TypeError(f"{name}: expected a floating-point tensor, got {curve.dtype}")
+    if curve.dim() < 2:
+        raise ValueError(f"{name}: expected shape [..., steps, dims], got {tuple(curve.shape)}")
+    if curve.shape[-2] == 0:
+        raise ValueError(f"{name}: a curve needs at least one step, got shape {tuple(curve.shape)}")
+
+
+def _check_mask(name: str, mask: Tensor | None, curve: Tensor) -> None:
+    if mask is None:
+        return
+    if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
+        raise TypeError(f"{name}: expected a bool tensor")
+    if mask.shape != curve.shape[:-1]:
+        raise ValueError(f"{name}: shape {tuple(mask.shape)} does not match the curve's "
+                         f"{tuple(curve.shape[:-1])}")
+
+
+def _flatten(name: str, curve: Tensor, mask: Tensor | None, batch_shape: torch.Size,
+             dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """[B, T, d] curve with valid points first (stable) and zero padding, and its [B, T] running count."""
+    steps, dims = curve.shape[-2:]
+    nan = torch.isnan(curve).any(-1)
+    if (nan if mask is None else nan & mask).any():
+        raise ValueError(f"{name}: NaN coordinates at valid steps")
+    curve = curve.to(dtype).expand(*batch_shape, steps, dims).reshape(-1, steps, dims)
+    if mask is None:
+        count = torch.arange(1, steps + 1, device=curve.device).expand(curve.shape[0], steps)
+        return curve, count
+    mask = mask.expand(*batch_shape, steps).reshape(-1, steps)
+    count = mask.cumsum(-1)
+    slot = torch.where(mask, count - 1, steps)  # invalid steps go to a scratch slot, then dropped
+    packed = curve.new_zeros(curve.shape[0], steps + 1, dims)
+    packed.scatter_(1, slot.unsqueeze(-1).expand(-1, -1, dims), curve.masked_fill(~mask.unsqueeze(-1), 0.0))
+    return packed[:, :steps], count
+
+
+def prepare_pairs(x: Tensor, y: Tensor, x_mask: Tensor | None = None,
+                  y_mask: Tensor | None = None) -> CurvePairs:
+    """Validate, broadcast and flatten two batches of curves (see the module docstring)."""
+    _check_curve("x", x)
+    _check_curve("y", y)
+    if x.shape[-1] != y.shape[-1]:
+        raise ValueError(f"x and y: point dimensions differ ({x.shape[-1]} vs {y.shape[-1]})")
+    if x.device != y.device:
+        raise ValueError(f"x and y: on different devices ({x.device} vs {y.device})")
+    _check_mask("x_mask", x_mask, x)
+    _check_mask("y_mask", y_mask, y)
+    try:
+        batch_shape = torch.broadcast_shapes(x.shape[:-2], y.shape[:-2])
+    except RuntimeError:
+        raise ValueError(f"x and y: leading shapes {tuple(x.shape[:-2])} and {tuple(y.shape[:-2])} "
+                         "do not broadcast") from None
+    if batch_shape.numel() == 0:
+        raise ValueError(f"x and y: empty batch (leading shape {tuple(batch_shape)})")
+    dtype = torch.promote_types(x.dtype, y.dtype)
+    x, x_count = _flatten("x", x, x_mask, batch_shape, dtype)
+    y, y_count = _flatten("y", y, y_mask, batch_shape, dtype)
+    return CurvePairs(x, y, x_count, y_count, batch_shape)
+
+
+def end_cells(pairs: CurvePairs) -> tuple[Tensor, Tensor]:
+    """[1, B] row and column of the last valid cell of each pair (-1 for an empty curve)."""
+    return (pairs.x_len - 1).unsqueeze(0), (pairs.y_len - 1).unsqueeze(0)
+
+
+def prefix_cells(pairs: CurvePairs) -> tuple[Tensor, Tensor]:
+    """[T, B] last valid cell of the prefix pair (x[:t+1], y[:t+1]) for every step t."""
+    if pairs.x_count.shape[1] != pairs.y_count.shape[1]:
+        raise ValueError("x and y: prefix distances need curves of equal step counts, got "
+                         f"{pairs.x_count.shape[1]} and {pairs.y_count.shape[1]}")
+    return (pairs.x_count - 1).t(), (pairs.y_count - 1).t()
+
+
+def pairwise_sq_dist(x: Tensor, y: Tensor) -> Tensor:
+    """[B, n, m] squared Euclidean distances, computed exactly (no |x|^2 + |y|^2 - 2xy)."""
+    return (x.unsqueeze(2) - y.unsqueeze(1)).square().sum(-1)
+
+
+def skew(cost: Tensor, fill: float) -> Tensor:
+    """Lay a [B, n, m] cell table out by anti-diagonals: [B, n+m-1, n], entry [b, k, i] = cost[b, i, k-i].
+
+    Cells off the table are ``fill``. Every cell of one anti-diagonal depends only on the two before
+    it, so a DP sweeps k with whole-diagonal tensor operations.
+    """
+    _, n, m = cost.shape
+    k = torch.arange(n + m - 1, device=cost.device).unsqueeze(1)
+    i = torch.arange(n, device=cost.device).unsqueeze(0)
+    j = k - i
+    j = torch.where((j >= 0) & (j < m), j, m)  # column m of the padded table holds `fill`
+    padded = torch.nn.functional.pad(cost, (0, 1), value=fill)
+    return padded[:, i.expand_as(j), j]
+
+
+def unskew(diagonals: Tensor, m: int) -> Tensor:
+    """Inverse of :func:`skew` on the table's own cells: [B, n+m-1, n] -> [B, n, m]."""
+    n = diagonals.shape[-1]
+    i = torch.arange(n, device=diagonals.device).unsqueeze(1)
+    j = torch.arange(m, device=diagonals.device).unsqueeze(0)
+    return diagonals[:, (i + j), i.expand(n, m)]
+
+
+def wavefront(diagonals: Tensor, step, fill: float) -> Tensor:
+    """Run a Fréchet-type DP over skewed cells [B, K, n]; return the table [B, K, n+1].
+
+    ``step(up, left, corner, cost)`` gives a diagonal's values from the neighbours of each cell:
+    (i-1, j), (i, j-1) and (i-1, j-1). Column 0 of the result is padding (``fill``), so cell i of
+    diagonal k sits at column i+1.
+    """
+    b, k_total, n = diagonals.shape
+    table = diagonals.new_full((b, k_total, n + 1), fill)
+    table[:, 0, 1:] = diagonals[:, 0]
+    none = diagonals.new_full((b, n), fill)
+    for k in range(1, k_total):
+        corner = table[:, k - 2, :n] if k >= 2 else none
+        table[:, k, 1:] = step(table[:, k - 1, :n], table[:, k - 1, 1:], corner, diagonals[:, k])
+    return table
+
+
+def read_cells(table: Tensor, rows: Tensor, cols: Tensor, empty: float) -> Tensor:
+    """[Q, B] values of a :func:`wavefront` table at cells (rows, cols) [Q, B]; ``empty`` where -1."""
+    b = torch.arange(table.shape[0], device=table.device).expand_as(rows)
+    value = table[b, (rows + cols).clamp(min=0), rows.clamp(min=0) + 1]
+    return value.masked_fill((rows < 0) | (cols < 0), empty)

@@ -1,0 +1,137 @@
+"""Exact discrete Fréchet distance (Eiter & Mannila 1994), batched and masked.
+
+``R[i, j] = max(d(x_i, y_j), min(R[i-1, j], R[i, j-1], R[i-1, j-1]))`` and ``d_F = R[n-1, m-1]``.
+The DP runs on squared distances and takes one square root at the end (the same value, fewer roots).
+
+Two backends compute the same numbers:
+- ``numba`` (CPU): pairs of a chunk sit side by side in SIMD lanes and each row of the table is swept
+  once; chunks run in parallel on all cores. This is the fast path for labelling whole datasets.
+- ``torch`` (any device, CUDA included): the table is swept by anti-diagonals with whole-batch
+  tensor operations.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+from torch import Tensor
+
+from fsn_plugin.score._curves import (CurvePairs, end_cells, pairwise_sq_dist, prefix_cells,
+                                      prepare_pairs, read_cells, skew, wavefront)
+
+BACKENDS = ("auto", "numba", "torch")
+_LANES = 32  # pairs per SIMD chunk of the numba kernel
+
+
+@numba.njit(parallel=True, boundscheck=False, error_model="numpy", cache=True)
+def _frechet_rows(x, y, rows, cols, out):  # pragma: no cover - compiled
+    """x [n, 2, B], y [m, 2, B], rows/cols [Q, B] query cells (-1: empty) -> out [Q, B] squared."""
+    n, m, total = x.shape[0], y.shape[0], x.shape[2]
+    queries = rows.shape[0]
+    for chunk in numba.prange((total + _LANES - 1) // _LANES):
+        b0 = chunk * _LANES
+        width = min(total, b0 + _LANES) - b0
+        table = np.empty((m, _LANES), x.dtype)  # row i of the DP table, one lane per pair
+        corner = np.empty(_LANES, x.dtype)  # R[i-1, j-1] while row i is swept
+        for i in range(n):
+            xi0, xi1 = x[i, 0, b0:b0 + width], x[i, 1, b0:b0 + width]
+            if i == 0:
+                for j in range(m):
+                    yj0, yj1 = y[j, 0, b0:b0 + width], y[j, 1, b0:b0 + width]
+                    for b in range(width):
+                        dx, dy = xi0[b] - yj0[b], xi1[b] - yj1[b]
+                        cost = dx * dx + dy * dy
+                        if j > 0:
+                            left = table[j - 1, b]
+                            cost = cost if cost > left else left
+                        table[j, b] = cost
+            else:
+                for b in range(width):
+                    dx, dy = xi0[b] - y[0, 0, b0 + b], xi1[b] - y[0, 1, b0 + b]
+                    cost, up = dx * dx + dy * dy, table[0, b]
+                    corner[b] = up
+                    table[0, b] = cost if cost > up else up
+                for j in range(1, m):
+                    yj0, yj1 = y[j, 0, b0:b0 + width], y[j, 1, b0:b0 + width]
+                    here, left = table[j], table[j - 1]
+                    for b in range(width):
+                        dx, dy = xi0[b] - yj0[b], xi1[b] - yj1[b]
+                        cost = dx * dx + dy * dy
+                        up, lf, dg = here[b], left[b], corner[b]
+                        best = up if up < lf else lf
+                        best = dg if dg < best else best
+                        corner[b] = up
+                        here[b] = cost if cost > best else best
+            for q in range(queries):
+                for b in range(width):
+                    if rows[q, b0 + b] == i and cols[q, b0 + b] >= 0:
+                        out[q, b0 + b] = table[cols[q, b0 + b], b]
+    return out
+
+
+def _numba_sq(pairs: CurvePairs, rows: Tensor, cols: Tensor) -> Tensor:
+    x = pairs.x.permute(1, 2, 0).contiguous().numpy()  # pairs innermost: one SIMD lane each
+    y = pairs.y.permute(1, 2, 0).contiguous().numpy()
+    out = np.full(rows.shape, np.inf, dtype=x.dtype)
+    _frechet_rows(x, y, rows.numpy(), cols.numpy(), out)
+    return torch.from_numpy(out)
+
+
+def _exact_step(up: Tensor, left: Tensor, corner: Tensor, cost: Tensor) -> Tensor:
+    return torch.maximum(cost, torch.minimum(torch.minimum(up, left), corner))
+
+
+def _torch_sq(pairs: CurvePairs, rows: Tensor, cols: Tensor) -> Tensor:
+    table = wavefront(skew(pairwise_sq_dist(pairs.x, pairs.y), float("inf")), _exact_step, float("inf"))
+    return read_cells(table, rows, cols, float("inf"))
+
+
+def _solve(pairs: CurvePairs, rows: Tensor, cols: Tensor, backend: str) -> Tensor:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    on_cpu = pairs.x.device.type == "cpu"
+    if backend == "numba" and not on_cpu:
+        raise ValueError(f"backend: 'numba' runs on the CPU, the curves are on {pairs.x.device}")
+    use_numba = backend == "numba" or (backend == "auto" and on_cpu)
+    with torch.no_grad():
+        squared = _numba_sq(pairs, rows, cols) if use_numba else _torch_sq(pairs, rows, cols)
+    return squared.sqrt()
+
+
+def frechet_distance(x: Tensor, y: Tensor, x_mask: Tensor | None = None, y_mask: Tensor | None = None,
+                     *, backend: str = "auto") -> Tensor:
+    """Exact discrete Fréchet distance between two batches of curves.
+
+    Args:
+        x: [..., n, d] curves (metres).
+        y: [..., m, d] curves; leading dimensions broadcast with ``x``'s.
+        x_mask, y_mask: [..., n] / [..., m] bool, True at valid steps; masked steps are removed from
+            their curve, so curves of different valid lengths share one tensor.
+        backend: ``auto`` (numba on CPU, torch elsewhere), ``numba`` or ``torch``.
+
+    Returns:
+        [...] distances in the curves' units and dtype; ``inf`` where a curve has no valid step.
+        Not differentiable (labels need none): use :func:`fsn_plugin.score.soft.soft_frechet_distance`.
+    """
+    pairs = prepare_pairs(x, y, x_mask, y_mask)
+    rows, cols = end_cells(pairs)
+    return _solve(pairs, rows, cols, backend)[0].reshape(pairs.batch_shape)
+
+
+def frechet_prefix_distances(x: Tensor, y: Tensor, x_mask: Tensor | None = None,
+                             y_mask: Tensor | None = None, *, backend: str = "auto") -> Tensor:
+    """Fréchet distances of every prefix pair from one DP: out[..., t] = d_F(x[..., :t+1], y[..., :t+1]).
+
+    The DP table of the full pair holds each prefix pair at cell (t, t) (with masks, at the last valid
+    points of the two prefixes), so all horizons of an intercepted prediction cost one DP.
+
+    Args:
+        x, y: [..., T, d] curves with the same step count T; leading dimensions broadcast.
+        x_mask, y_mask: optional [..., T] validity masks.
+
+    Returns:
+        [..., T] distances; ``inf`` where a prefix has no valid step.
+    """
+    pairs = prepare_pairs(x, y, x_mask, y_mask)
+    rows, cols = prefix_cells(pairs)
+    return _solve(pairs, rows, cols, backend).t().reshape(*pairs.batch_shape, -1)

@@ -1,0 +1,139 @@
+"""Scores by name, the FSN score ``q = d / f`` and the horizon labels ``f_gt = argmin_f q``.
+
+A score function gives, for predictions and ground truth cut at each horizon f, a distance in metres:
+
+    score(pred [..., T, 2], gt [..., T, 2], gt_mask [..., T] | None, horizons) -> [..., H]
+
+where entry h compares ``pred[..., :f]`` with ``gt[..., :f]`` for ``f = horizons[h]``. The built-in
+scores below are registered through the plugin hook ``fsn_register_scores`` like any other.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor
+
+from fsn_plugin.hookspecs import hookimpl
+from fsn_plugin.score.frechet import frechet_prefix_distances
+from fsn_plugin.score.soft import fdk_distance, soft_frechet_distance
+
+REDUCTIONS = ("min", "top1", "all")
+
+
+def _end_valid(gt_mask: Tensor | None, like: Tensor, horizons: Sequence[int]) -> Tensor:
+    """[..., H] whether the ground truth is valid at the last step of each horizon."""
+    if gt_mask is None:
+        return torch.ones(*like.shape[:-2], len(horizons), dtype=torch.bool, device=like.device)
+    return gt_mask[..., [f - 1 for f in horizons]]
+
+
+def frechet_score(pred: Tensor, gt: Tensor, gt_mask: Tensor | None, horizons: Sequence[int]) -> Tensor:
+    """Exact discrete Fréchet distance of each prefix pair, one DP for all horizons."""
+    steps = max(horizons)
+    mask = None if gt_mask is None else gt_mask[..., :steps]
+    prefix = frechet_prefix_distances(pred[..., :steps, :], gt[..., :steps, :], None, mask)
+    return prefix[..., [f - 1 for f in horizons]]
+
+
+def fde_score(pred: Tensor, gt: Tensor, gt_mask: Tensor | None, horizons: Sequence[int]) -> Tensor:
+    """Displacement at the last step of each horizon."""
+    ends = [f - 1 for f in horizons]
+    error = (pred[..., ends, :] - gt[..., ends, :]).norm(dim=-1)
+    return error.masked_fill(~_end_valid(gt_mask, pred, horizons), float("inf"))
+
+
+def ade_score(pred: Tensor, gt: Tensor, gt_mask: Tensor | None, horizons: Sequence[int]) -> Tensor:
+    """Mean displacement over the valid steps of each horizon."""
+    error = (pred[..., : max(horizons), :] - gt[..., : max(horizons), :]).norm(dim=-1)
+    valid = torch.ones_like(error, dtype=torch.bool) if gt_mask is None else gt_mask[..., : max(horizons)].expand_as(error)
+    total = (error * valid).cumsum(-1)[..., [f - 1 for f in horizons]]
+    count = valid.cumsum(-1)[..., [f - 1 for f in horizons]]
+    return torch.where(count > 0, total / count.clamp(min=1), float("inf"))
+
+
+def _per_horizon(distance):
+    def score(pred: Tensor, gt: Tensor, gt_mask: Tensor | None, horizons: Sequence[int]) -> Tensor:
+        columns = []
+        for f in horizons:
+            mask = None if gt_mask is None else gt_mask[..., :f]
+            columns.append(distance(pred[..., :f, :], gt[..., :f, :], None, mask))
+        return torch.stack(columns, -1)
+    score.__doc__ = f"{distance.__name__} of each horizon's prefix pair (one computation per horizon)."
+    return score
+
+
+@hookimpl
+def fsn_register_scores(register) -> None:
+    register("frechet", frechet_score)
+    register("fdk", _per_horizon(fdk_distance))
+    register("soft_frechet", _per_horizon(soft_frechet_distance))
+    register("ade", ade_score)
+    register("fde", fde_score)
+
+
+def horizon_scores(pred: Tensor | Mapping[int, Tensor], gt: Tensor, horizons: Sequence[int], *,
+                   gt_mask: Tensor | None = None, score: str = "frechet", reduction: str = "min",
+                   probs: Tensor | None = None) -> Tensor:
+    """The FSN score ``q[n, h] = d(pred_f, gt_f) / f`` of every agent at every horizon (Eq. 6).
+
+    Args:
+        pred: [N, K, T, 2] one K-mode prediction cut to each horizon (the IR baseline), or a mapping
+            ``{f: [N, K, f', 2]}`` with one prediction per horizon, f' >= f (the IT baseline).
+        gt: [N, T, 2] ground-truth future (same frame and units as ``pred``).
+        horizons: the horizon set, e.g. 5..30.
+        gt_mask: [N, T] validity of ``gt``; a horizon whose last step is invalid scores ``inf``.
+        score: a registered score name (``frechet``, ``fdk``, ``soft_frechet``, ``ade``, ``fde``, ...).
+        reduction: how modes are scored: ``min`` (best mode), ``top1`` (most probable, needs
+            ``probs`` [N, K]) or ``all`` (mean over modes).
+
+    Returns:
+        [N, H] scores in metres per step; ``inf`` where an agent cannot be scored at a horizon.
+    """
+    from fsn_plugin.plugins import get_score
+
+    score_fn = get_score(score)
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction: expected one of {REDUCTIONS}, got {reduction!r}")
+    if gt.dim() != 3 or gt.shape[0] == 0:
+        raise ValueError(f"gt: expected a non-empty [N, T, 2] tensor, got {tuple(gt.shape)}")
+    if gt_mask is not None and gt_mask.shape != gt.shape[:2]:
+        raise ValueError(f"gt_mask: shape {tuple(gt_mask.shape)} does not match gt's {tuple(gt.shape[:2])}")
+    for f in horizons:
+        if not 1 <= f <= gt.shape[1]:
+            raise ValueError(f"horizons: {f} outside 1..{gt.shape[1]} (the ground truth's steps)")
+    steps = {f: pred for f in horizons} if isinstance(pred, Tensor) else pred
+    missing = [f for f in horizons if f not in steps]
+    if missing:
+        raise ValueError(f"pred: no prediction for horizons {missing}")
+    columns = []
+    for f in horizons:
+        p = steps[f]
+        if p.dim() != 4 or p.shape[0] != gt.shape[0] or p.shape[2] < f or p.shape[3] != gt.shape[2]:
+            raise ValueError(f"pred: expected [N={gt.shape[0]}, K, >={f}, {gt.shape[2]}] at horizon {f}, "
+                             f"got {tuple(p.shape)}")
+    if isinstance(pred, Tensor):
+        distances = score_fn(pred, gt.unsqueeze(1), None if gt_mask is None else gt_mask.unsqueeze(1), horizons)
+    else:
+        for f in horizons:
+            columns.append(score_fn(steps[f], gt.unsqueeze(1), None if gt_mask is None else gt_mask.unsqueeze(1), [f]))
+        distances = torch.cat(columns, -1)  # [N, K, H]
+    per_step = distances / torch.as_tensor(horizons, dtype=distances.dtype, device=distances.device)
+    if gt_mask is not None:  # a horizon whose last ground-truth step is missing cannot be scored
+        per_step = per_step.masked_fill(~gt_mask[:, [f - 1 for f in horizons]].unsqueeze(1), float("inf"))
+    if reduction == "min":
+        return per_step.min(1).values
+    if reduction == "all":
+        return per_step.mean(1)
+    if probs is None or probs.shape != per_step.shape[:2]:
+        raise ValueError(f"probs: reduction 'top1' needs mode probabilities [N, K] = {tuple(per_step.shape[:2])}")
+    return per_step.gather(1, probs.argmax(1)[:, None, None].expand(-1, 1, per_step.shape[2])).squeeze(1)
+
+
+def horizon_labels(scores: Tensor, horizons: Sequence[int]) -> Tensor:
+    """``f_gt = argmin_f q^f`` (Eq. 8) per agent: [N, H] scores -> [N] horizons, -1 where none is finite."""
+    if scores.dim() != 2 or scores.shape[1] != len(horizons):
+        raise ValueError(f"scores: expected [N, {len(horizons)}], got {tuple(scores.shape)}")
+    table = torch.as_tensor(horizons, device=scores.device)
+    finite = torch.isfinite(scores).any(1)
+    return torch.where(finite, table[scores.argmin(1)], -1)

@@ -1,0 +1,109 @@
+"""The few data types that cross the boundary between the toolkit and an adapter."""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class AdapterSpec:
+    """Where FSN plugs into a backbone (returned by the ``fsn_spec`` hook).
+
+    Attributes:
+        latent_path: dotted name of the submodule whose output is the mode-agnostic latent [N, D]
+            that the APM reads (HiVT: ``global_interactor.norm``).
+        decoder_path: dotted name of the decoder submodule; its call's inputs are what every
+            sub-decoder of the bank is fed (HiVT: ``decoder``).
+        feature_path: dotted name, inside a decoder, of the submodule whose output is the hidden
+            feature that the KL term distils (HiVT: ``aggr_embed``).
+        latent_dim: D, the width of the latent.
+        future_steps: F, the longest horizon the backbone predicts.
+        num_modes: K, trajectories per agent.
+        feature_agent_dim: the agent dimension of the hidden feature (HiVT's is [K, N, D]: 1).
+    """
+
+    latent_path: str
+    decoder_path: str
+    feature_path: str
+    latent_dim: int
+    future_steps: int
+    num_modes: int
+    feature_agent_dim: int = 0
+
+
+class DecoderCall(NamedTuple):
+    """The positional and keyword arguments a decoder was called with."""
+
+    args: tuple
+    kwargs: dict
+
+
+class _TensorFields:
+    """``to(device)`` and ``select(index)`` over the tensor fields of a dataclass (agents first)."""
+
+    def to(self, device: torch.device | str):
+        return replace(self, **{f.name: getattr(self, f.name).to(device)
+                                for f in fields(self) if isinstance(getattr(self, f.name), Tensor)})
+
+    def select(self, index: Tensor):
+        """The same record for the agents ``index`` only."""
+        return replace(self, **{f.name: getattr(self, f.name)[index]
+                                for f in fields(self) if isinstance(getattr(self, f.name), Tensor)})
+
+
+@dataclass(frozen=True)
+class Target(_TensorFields):
+    """Ground truth of a batch, in the frame of :class:`Prediction` (a common frame per scene, metres).
+
+    Attributes:
+        future: [N, F, 2] future positions.
+        valid: [N, F] bool, where ``future`` is observed.
+        eval_mask: [N] bool, the agents the metrics score (Argoverse: the focal agent).
+        scene: [N] long, the index of each agent's scene in the batch (joint metrics group by it).
+        heading: [N] heading at the last observed step (rad), or None.
+        size: [N, 2] length and width (m), or None.
+        history: [N, H, 2] observed positions, or None (used for figures only).
+        history_valid: [N, H] bool, or None.
+    """
+
+    future: Tensor
+    valid: Tensor
+    eval_mask: Tensor
+    scene: Tensor
+    heading: Tensor | None = None
+    size: Tensor | None = None
+    history: Tensor | None = None
+    history_valid: Tensor | None = None
+
+
+@dataclass(frozen=True)
+class Prediction(_TensorFields):
+    """K-mode predictions of N agents in the frame of :class:`Target`.
+
+    Attributes:
+        traj: [N, K, T, 2] positions (m); steps past an agent's horizon are NaN.
+        logits: [N, K] mode scores; ``probs`` is their softmax.
+        horizon: [N] long, the steps each agent was predicted for (<= T).
+    """
+
+    traj: Tensor
+    logits: Tensor
+    horizon: Tensor
+
+    @property
+    def probs(self) -> Tensor:
+        return self.logits.softmax(-1)
+
+
+def move_batch(batch: Any, device: torch.device | str) -> Any:
+    """Move a backbone batch to ``device``: anything with ``.to``, or nested tuples/lists/dicts of it."""
+    if hasattr(batch, "to"):
+        return batch.to(device)
+    if isinstance(batch, dict):
+        return {key: move_batch(value, device) for key, value in batch.items()}
+    if isinstance(batch, (tuple, list)):
+        return type(batch)(move_batch(value, device) for value in batch)
+    return batch
