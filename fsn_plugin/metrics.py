@@ -201,7 +201,8 @@ class JointMetrics:
         pair_counts = (counts[first] & counts[second])[:, None]  # [P, 1, H]
         scenes, k = agents.shape[0], pred.shape[1]
         per_scene = torch.zeros(scenes, k, len(self.horizons), dtype=torch.float64, device=pred.device)
-        per_scene.index_reduce_(0, scene[first], (hit & pair_counts).double(), "amax")
+        collided = (hit & pair_counts).double()
+        per_scene.scatter_reduce_(0, scene[first].view(-1, 1, 1).expand_as(collided), collided, "amax")
         eligible = agents >= 2  # [S, H]
         self.sums["CCR"] += (per_scene.sum(1) * eligible).sum(0).cpu()
         self.ccr_count += (eligible.double() * k).sum(0).cpu()

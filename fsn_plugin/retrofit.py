@@ -243,9 +243,13 @@ class FlexiSteps(nn.Module):
 
     # ------------------------------------------------------------------ training
 
+    def observe(self):
+        """Context manager: record the latent and decoder call of the backbone forward run inside it."""
+        return self.adapted.tap.observe()
+
     def losses(self, batch: Any, labels: Tensor | None, *, route: str = "all", lambda_kl: float = 0.5,
-               temperature: float = 1.0, apm_weight: float = 0.0, latent: Tensor | None = None,
-               call: DecoderCall | None = None) -> dict[str, Tensor]:
+               temperature: float = 1.0, apm_weight: float = 0.0, captured: LatentTap | None = None
+               ) -> dict[str, Tensor]:
         """The FSN training terms on a batch (Eq. 18 plus, optionally, the APM's own loss).
 
         Args:
@@ -256,8 +260,8 @@ class FlexiSteps(nn.Module):
                 (the APM's choice, as at inference).
             lambda_kl: weight of the KL term. temperature: its softmax temperature.
             apm_weight: weight of ``L_APM`` (0 keeps a pre-trained APM out of the objective).
-            latent, call: a latent and decoder call already captured (the mixin's case); by default the
-                backbone is run up to its decoder here.
+            captured: the tap of an :meth:`observe` block whose forward already ran (the mixin's case);
+                by default the backbone is run up to its decoder here.
 
         Returns:
             ``{"reg", "cls", "dd", "kl", "apm", "total"}`` with ``dd = reg + cls`` (agent-weighted over
@@ -265,8 +269,7 @@ class FlexiSteps(nn.Module):
         """
         if route not in ROUTES:
             raise ValueError(f"route: expected one of {ROUTES}, got {route!r}")
-        if latent is None or call is None:
-            latent, call = self.adapted.tap.encode(batch)
+        latent, call = captured.captured() if captured is not None else self.adapted.tap.encode(batch)
         n = latent.shape[0]
         if labels is not None and labels.shape != (n,):
             raise ValueError(f"labels: expected [{n}] label horizons, got shape {tuple(labels.shape)}")

@@ -1,0 +1,75 @@
+"""The example backbone's adapter: every hook against its contract, and the conformance checker."""
+import copy
+
+import pytest
+import torch
+
+from fsn_plugin.plugins import AdapterManager
+from fsn_plugin.testing import check_adapter
+from fsn_plugin.types import DecoderCall
+
+
+@pytest.fixture
+def manager():
+    return AdapterManager("example")
+
+
+def test_conformance(example_model, example_batch):
+    check_adapter("example", example_model, example_batch)
+
+
+def test_spec_names_real_submodules(manager, example_model):
+    spec = manager.hook.fsn_spec(model=example_model)
+    assert example_model.get_submodule(spec.latent_path) is example_model.encoder
+    assert example_model.get_submodule(spec.decoder_path) is example_model.decoder
+    assert (spec.latent_dim, spec.future_steps, spec.num_modes) == (64, 30, 6)
+
+
+def test_prediction_and_targets_share_the_scene_frame(manager, example_model, example_batch):
+    """A decoder output equal to the ground truth (agent frame) maps onto the targets exactly."""
+    target = manager.hook.fsn_targets(model=example_model, batch=example_batch)
+    n = len(target.future)
+    output = (example_batch.fut.unsqueeze(1).repeat(1, 6, 1, 1), torch.zeros(n, 6))
+    pred = manager.hook.fsn_prediction(model=example_model, batch=example_batch, output=output,
+                                       index=torch.arange(n))
+    valid = target.valid
+    assert torch.allclose(pred.traj[:, 0][valid], target.future[valid], atol=1e-4)
+    assert target.eval_mask.sum() == 6 and target.scene.max() == 5  # one focal agent per scene
+
+
+def test_loss_is_zero_for_a_perfect_mode_and_positive_otherwise(manager, example_model, example_batch):
+    n = len(example_batch.fut)
+    perfect = example_batch.fut.unsqueeze(1).repeat(1, 6, 1, 1)
+    perfect[:, 1:] += 5.0
+    logits = torch.zeros(n, 6)
+    logits[:, 0] = 20.0
+    terms = manager.hook.fsn_loss(model=example_model, batch=example_batch, output=(perfect, logits),
+                                  index=torch.arange(n), horizon=30)
+    assert terms["reg"].item() == pytest.approx(0.0, abs=1e-6) and terms["cls"].item() < 1e-6
+    shifted = manager.hook.fsn_loss(model=example_model, batch=example_batch, output=(perfect[:, :, :10] + 1.0, logits),
+                                    index=torch.arange(n), horizon=10)
+    assert shifted["reg"].item() > 0.4
+
+
+def test_select_agents_and_build_decoder(manager, example_model):
+    call = DecoderCall((), {"latent": torch.randn(5, 64)})
+    picked = manager.hook.fsn_select_agents(model=example_model, call=call, index=torch.tensor([4, 1]))
+    assert torch.equal(picked.kwargs["latent"], call.kwargs["latent"][[4, 1]])
+    decoder = manager.hook.fsn_build_decoder(model=example_model, horizon=12)
+    traj, logits = decoder(**call.kwargs)
+    assert traj.shape == (5, 6, 12, 2) and logits.shape == (5, 6)
+
+
+def test_protocol_hooks_build_transform_and_collate(manager, synthetic_data):
+    from fsn_plugin.data.argoverse1 import Argoverse1Reader
+
+    options = manager.hook.fsn_model_options()
+    model = manager.hook.fsn_build_model(options={**options, "dim": 32}, horizon=10)
+    scene = Argoverse1Reader(synthetic_data / "map_files").read_scene(synthetic_data / "val" / "data" / "130.csv")
+    sample = manager.hook.fsn_transform(scene=scene, options=options)
+    now = scene.num_observed - 1
+    assert sample.num_nodes == int(scene.valid[:, now].sum())
+    assert torch.allclose(sample.hist[:, -1], torch.zeros(sample.num_nodes, 2), atol=1e-5)  # origin at t = 19
+    batch = manager.hook.fsn_collate(samples=[sample, copy.copy(sample)])
+    traj, logits = model(batch)
+    assert traj.shape == (2 * sample.num_nodes, 6, 10, 2)

@@ -1,0 +1,126 @@
+"""Exact discrete Fréchet distance against a brute-force recursion and closed forms."""
+from functools import lru_cache
+
+import numpy as np
+import pytest
+import torch
+
+from fsn_plugin.score.frechet import frechet_distance, frechet_prefix_distances
+
+BACKENDS = ["numba", "torch"]
+
+
+def brute_force(x: np.ndarray, y: np.ndarray) -> float:
+    """Eiter & Mannila's recursion, memoised: the textbook definition."""
+    @lru_cache(None)
+    def c(i, j):
+        d = float(np.linalg.norm(x[i] - y[j]))
+        if i == 0 and j == 0:
+            return d
+        if i == 0:
+            return max(d, c(0, j - 1))
+        if j == 0:
+            return max(d, c(i - 1, 0))
+        return max(d, min(c(i - 1, j), c(i, j - 1), c(i - 1, j - 1)))
+    return c(len(x) - 1, len(y) - 1)
+
+
+def walks(generator, *shape):
+    return torch.randn(*shape, dtype=torch.float64, generator=generator).cumsum(-2)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_matches_brute_force_with_unequal_lengths(backend):
+    g = torch.Generator().manual_seed(0)
+    x, y = walks(g, 40, 7, 2), walks(g, 40, 11, 2)
+    expected = torch.tensor([brute_force(a.numpy(), b.numpy()) for a, b in zip(x, y)], dtype=torch.float64)
+    assert torch.allclose(frechet_distance(x, y, backend=backend), expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_masks_remove_steps(backend):
+    g = torch.Generator().manual_seed(1)
+    x, y = walks(g, 30, 9, 2), walks(g, 30, 8, 2)
+    xm, ym = torch.rand(30, 9, generator=g) > 0.3, torch.rand(30, 8, generator=g) > 0.4
+    xm[:, 3], ym[:, 5] = True, True
+    x[~xm] = float("nan")  # masked steps may hold NaN
+    expected = [brute_force(a[m].numpy(), b[n].numpy()) for a, b, m, n in zip(x, y, xm, ym)]
+    out = frechet_distance(x, y, xm, ym, backend=backend)
+    assert np.allclose(out.numpy(), expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_closed_forms(backend):
+    t = torch.linspace(0, 10, 21, dtype=torch.float64)
+    line = torch.stack([t, torch.zeros_like(t)], -1)
+    parallel = line + torch.tensor([0.0, 2.5], dtype=torch.float64)
+    assert frechet_distance(line, parallel, backend=backend).item() == pytest.approx(2.5, abs=1e-12)
+    assert frechet_distance(line, line, backend=backend).item() == 0.0
+    # against its reverse, the two ends must be matched across: the distance is the segment's length
+    assert frechet_distance(line, line.flip(0), backend=backend).item() == pytest.approx(10.0, abs=1e-12)
+    point = torch.tensor([[3.0, 4.0]], dtype=torch.float64)
+    origin = torch.zeros(1, 2, dtype=torch.float64)
+    assert frechet_distance(point, origin, backend=backend).item() == pytest.approx(5.0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_prefix_distances_equal_separate_dps(backend):
+    g = torch.Generator().manual_seed(2)
+    x, y = walks(g, 12, 15, 2), walks(g, 12, 15, 2)
+    ym = torch.rand(12, 15, generator=g) > 0.2
+    ym[:, 0] = True
+    prefix = frechet_prefix_distances(x, y, None, ym, backend=backend)
+    for t in range(15):
+        separate = frechet_distance(x[:, : t + 1], y[:, : t + 1], None, ym[:, : t + 1], backend=backend)
+        assert torch.allclose(prefix[:, t], separate, rtol=0, atol=1e-12)
+
+
+def test_broadcasting_float32_and_backends_agree():
+    g = torch.Generator().manual_seed(3)
+    pred = walks(g, 5, 6, 30, 2).float()  # agents x modes
+    gt = walks(g, 5, 1, 30, 2).float()
+    a = frechet_distance(pred, gt, backend="numba")
+    b = frechet_distance(pred, gt, backend="torch")
+    assert a.shape == (5, 6) and a.dtype == torch.float32
+    assert torch.allclose(a, b, rtol=1e-6, atol=1e-6)
+    reference = frechet_distance(pred.double(), gt.double(), backend="numba")
+    assert torch.allclose(a.double(), reference, rtol=1e-5, atol=1e-4)
+
+
+def test_empty_curve_is_infinite():
+    x = torch.zeros(2, 4, 2, dtype=torch.float64)
+    mask = torch.tensor([[True] * 4, [False] * 4])
+    out = frechet_distance(x, x, mask, None)
+    assert out[0] == 0 and torch.isinf(out[1])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    g = torch.Generator().manual_seed(4)
+    x, y = walks(g, 64, 30, 2), walks(g, 64, 30, 2)
+    assert torch.allclose(frechet_distance(x.cuda(), y.cuda()).cpu(), frechet_distance(x, y), atol=1e-12)
+
+
+@pytest.mark.parametrize("args, message", [
+    ((torch.zeros(3, 5, 2), torch.zeros(3, 5, 3)), "point dimensions"),
+    ((torch.zeros(3, 5, 2), torch.zeros(4, 5, 2)), "do not broadcast"),
+    ((torch.zeros(0, 5, 2), torch.zeros(0, 5, 2)), "empty batch"),
+    ((torch.zeros(3, 5, 2), torch.zeros(3, 0, 2)), "y: a curve needs at least one step"),
+    ((torch.zeros(3, 5, 2, dtype=torch.long), torch.zeros(3, 5, 2)), "x: expected a floating-point"),
+    ((torch.full((3, 5, 2), float("nan")), torch.zeros(3, 5, 2)), "x: NaN coordinates"),
+])
+def test_bad_input_names_the_argument(args, message):
+    with pytest.raises((ValueError, TypeError), match=message):
+        frechet_distance(*args)
+
+
+def test_bad_mask_and_backend():
+    x = torch.zeros(3, 5, 2)
+    with pytest.raises(ValueError, match="x_mask: shape"):
+        frechet_distance(x, x, torch.ones(3, 4, dtype=torch.bool))
+    with pytest.raises(TypeError, match="y_mask: expected a bool"):
+        frechet_distance(x, x, None, torch.ones(3, 5))
+    with pytest.raises(ValueError, match="backend"):
+        frechet_distance(x, x, backend="cuda")
+    with pytest.raises(ValueError, match="equal step counts"):
+        frechet_prefix_distances(x, torch.zeros(3, 6, 2))

@@ -1,0 +1,144 @@
+"""Metrics on closed-form tracks, batch accumulation, joint metrics and collisions."""
+import math
+
+import pytest
+import torch
+
+from fsn_plugin.metrics import (AdaptiveMetrics, DisplacementMetrics, JointMetrics, displacement_metrics,
+                                joint_metrics)
+
+T = 30
+t = torch.arange(1, T + 1, dtype=torch.float64)
+
+
+def track(speed, heading_deg=0.0, offset=(0.0, 0.0)):
+    a = math.radians(heading_deg)
+    return torch.stack([t * speed * math.cos(a) + offset[0], t * speed * math.sin(a) + offset[1]], -1)
+
+
+def test_stationary_agent_with_constant_offset_k1():
+    gt = torch.zeros(1, T, 2, dtype=torch.float64)
+    pred = torch.full((1, 1, T, 2), 0.0, dtype=torch.float64)
+    pred[..., 0] = 3.0
+    out = displacement_metrics(pred, gt, [5, 30])
+    for h in (5, 30):
+        assert out[h] == {"count": 1, "minADE": 3.0, "minFDE": 3.0, "MR": 1.0}
+
+
+def test_straight_track_with_a_speed_error():
+    gt = track(1.0).unsqueeze(0)
+    pred = track(1.1).view(1, 1, T, 2)
+    out = displacement_metrics(pred, gt, [10, 20])
+    assert out[10]["minFDE"] == pytest.approx(1.0) and out[20]["minFDE"] == pytest.approx(2.0)
+    assert out[10]["minADE"] == pytest.approx(0.1 * 11 / 2) and out[20]["minADE"] == pytest.approx(0.1 * 21 / 2)
+    assert out[10]["MR"] == 0.0 and out[20]["MR"] == 0.0
+
+
+def test_diagonal_six_modes_best_by_fde_and_brier():
+    gt = track(1.0, 45.0).unsqueeze(0)
+    modes = torch.stack([track(1.0, a) for a in (-30, 0, 30, 45, 60, 90)]).unsqueeze(0)  # [1, 6, T, 2]
+    probs = torch.tensor([[0.1, 0.1, 0.1, 0.4, 0.2, 0.1]], dtype=torch.float64)
+    out = displacement_metrics(modes, gt, [30], probs=probs)[30]
+    assert out["minFDE"] == pytest.approx(0.0, abs=1e-12) and out["minADE"] == pytest.approx(0.0, abs=1e-12)
+    assert out["brier_minFDE"] == pytest.approx((1 - 0.4) ** 2)
+    # best by FDE, not ADE: a mode that is right at the end but wrong on the way wins
+    zigzag = gt.clone()
+    zigzag[:, 5:25] += 5.0
+    close_on_average = gt + 1.0
+    out = displacement_metrics(torch.stack([zigzag, close_on_average], 1), gt, [30])[30]
+    assert out["minFDE"] == pytest.approx(0.0) and out["minADE"] == pytest.approx(20 * 5 * math.sqrt(2) / 30)
+
+
+def test_accumulation_equals_one_pass():
+    g = torch.Generator().manual_seed(0)
+    pred = torch.randn(50, 6, T, 2, generator=g, dtype=torch.float64).cumsum(2)
+    gt = torch.randn(50, T, 2, generator=g, dtype=torch.float64).cumsum(1)
+    valid = torch.rand(50, T, generator=g) > 0.1
+    probs = torch.rand(50, 6, generator=g, dtype=torch.float64).softmax(-1)
+    scored = torch.rand(50, generator=g) > 0.3
+    metric = DisplacementMetrics([5, 10, 30])
+    for rows in (slice(0, 7), slice(7, 31), slice(31, 50)):
+        metric.update(pred[rows], gt[rows], valid[rows], probs[rows], scored[rows])
+    whole = displacement_metrics(pred, gt, [5, 10, 30], valid, probs, scored)
+    for h in (5, 10, 30):
+        assert metric.compute()[h]["count"] == whole[h]["count"]
+        for key in ("minADE", "minFDE", "MR", "brier_minFDE"):
+            assert metric.compute()[h][key] == pytest.approx(whole[h][key], rel=1e-12)
+    metric.reset()
+    assert metric.compute()[5] == {"count": 0, "minADE": None, "minFDE": None, "MR": None, "brier_minFDE": None}
+
+
+def test_bins_exclude_agents_that_stop_early_or_are_not_scored():
+    gt = track(1.0).expand(3, T, 2)
+    pred = gt.unsqueeze(1).clone()
+    pred[0, :, 10:] = float("nan")  # predicted for 10 steps only
+    valid = torch.ones(3, T, dtype=torch.bool)
+    valid[1, 19] = False  # no ground truth at step 20
+    out = displacement_metrics(pred, gt, [10, 20], valid, eval_mask=torch.tensor([True, True, False]))
+    assert out[10]["count"] == 2 and out[20]["count"] == 0 and out[20]["minFDE"] is None
+
+
+def test_adaptive_metrics_score_each_agent_at_its_horizon():
+    gt = torch.stack([track(1.0), track(2.0)])
+    pred = torch.stack([track(1.1), track(2.0) + 1.0]).unsqueeze(1)
+    metric = AdaptiveMetrics()
+    metric.update(pred, gt, None, None, None, torch.tensor([10, 20]))
+    out = metric.compute()
+    assert out["count"] == 2 and out["mean_horizon"] == 15
+    assert out["minFDE"] == pytest.approx((1.0 + math.sqrt(2)) / 2)
+
+
+def test_joint_metrics_use_one_mode_for_the_scene():
+    gt = torch.stack([track(1.0, 0, (0, 0)), track(1.0, 0, (0, 10))])  # two lanes 10 m apart
+    mode0 = torch.stack([track(1.0, 0, (0, 0)), track(1.0, 0, (0, 16))])  # exact, 6 m off
+    mode1 = torch.stack([track(1.0, 0, (0, 2)), track(1.0, 0, (0, 12))])  # 2 m off, 2 m off
+    pred = torch.stack([mode0, mode1], 1)  # [2 agents, 2 modes, T, 2]
+    out = joint_metrics(pred, gt, torch.tensor([0, 0]), [30])[30]
+    assert out["minJointFDE"] == pytest.approx(2.0) and out["minJointADE"] == pytest.approx(2.0)
+    marginal = displacement_metrics(pred, gt, [30])[30]["minFDE"]
+    assert marginal == pytest.approx(1.0)  # each agent alone would pick its own best mode
+
+
+def test_cross_collision_rate_with_oriented_boxes():
+    ahead = track(1.0, 0, (0, 0))
+    side_by_side = track(1.0, 0, (0, 1.5))  # 1.5 m apart, boxes 1.8 m wide: overlap
+    separate = track(1.0, 0, (0, 3.0))
+    crossing = track(1.0, 90, (15, -15))  # drives up through the first agent's path at x = 15
+    gt = torch.stack([ahead, separate])
+    pred = torch.stack([torch.stack([ahead, ahead]), torch.stack([side_by_side, separate])], 0)  # [2, K=2, T, 2]
+    out = joint_metrics(pred, gt, torch.tensor([0, 0]), [30])[30]
+    assert out["CCR"] == pytest.approx(0.5) and out["ccr_count"] == 2
+    pred = torch.stack([ahead, crossing]).unsqueeze(1)
+    out = joint_metrics(pred, torch.stack([ahead, crossing]), torch.tensor([0, 0]), [5, 30])
+    assert out[5]["CCR"] == 0.0 and out[30]["CCR"] == 1.0  # they meet at step 15
+    # agents of different scenes never collide; a lone agent makes no collision pair
+    out = joint_metrics(torch.stack([ahead, ahead]).unsqueeze(1), gt, torch.tensor([0, 1]), [30])[30]
+    assert out["ccr_count"] == 0 and out["CCR"] is None and out["count"] == 2
+
+
+def test_joint_accumulation_equals_one_pass():
+    g = torch.Generator().manual_seed(1)
+    pred = torch.randn(40, 3, T, 2, generator=g, dtype=torch.float64).cumsum(2)
+    gt = torch.randn(40, T, 2, generator=g, dtype=torch.float64).cumsum(1)
+    scene = torch.arange(40) // 4
+    metric = JointMetrics([10, 30])
+    for rows in (slice(0, 12), slice(12, 40)):
+        metric.update(pred[rows], gt[rows], scene[rows])
+    whole = joint_metrics(pred, gt, scene, [10, 30])
+    for h in (10, 30):
+        for key in ("minJointADE", "minJointFDE", "CCR"):
+            assert metric.compute()[h][key] == pytest.approx(whole[h][key], rel=1e-12)
+
+
+def test_bad_input():
+    gt = torch.zeros(2, T, 2)
+    with pytest.raises(ValueError, match="pred: expected"):
+        displacement_metrics(torch.zeros(2, T, 2), gt, [5])
+    with pytest.raises(ValueError, match="gt: expected"):
+        displacement_metrics(torch.zeros(3, 1, T, 2), gt, [5])
+    with pytest.raises(ValueError, match="horizons: 31 outside"):
+        displacement_metrics(torch.zeros(2, 1, T, 2), gt, [31])
+    with pytest.raises(ValueError, match="gt_valid"):
+        displacement_metrics(torch.zeros(2, 1, T, 2), gt, [5], torch.ones(2, 5, dtype=torch.bool))
+    with pytest.raises(ValueError, match="scene"):
+        joint_metrics(torch.zeros(2, 1, T, 2), gt, torch.zeros(3, dtype=torch.long), [5])

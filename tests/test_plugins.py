@@ -1,0 +1,80 @@
+"""Plugin discovery, error isolation, adapter validation, and the hook documentation contract."""
+import sys
+
+import pytest
+
+from fsn_plugin.hookspecs import hookimpl
+from fsn_plugin.plugins import AdapterManager, PluginError, build_registry
+
+@pytest.fixture
+def third_party(tmp_path, monkeypatch):
+    """A fake installed distribution with one good and one broken ``fsn_plugin`` entry point."""
+    (tmp_path / "toy_adapter.py").write_text(
+        "from fsn_plugin.hookspecs import hookimpl\n"
+        "class Toy:\n    pass\n"
+        "@hookimpl\ndef fsn_register_adapters(register):\n    register('toy', Toy)\n"
+        "@hookimpl\ndef fsn_register_scores(register):\n    register('zero', lambda p, g, m, h: p.sum() * 0)\n")
+    dist = tmp_path / "toy_adapter-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: toy-adapter\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[fsn_plugin]\ntoy = toy_adapter\nbroken = no_such_module_xyz\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield
+    sys.modules.pop("toy_adapter", None)
+
+
+def test_bundled_adapter_registers_through_its_entry_point():
+    registry = build_registry()
+    assert "example" in registry.adapters
+    assert registry.adapters["example"].source.startswith("entry point example = fsn_example.plugin")
+    assert {"frechet", "fdk", "soft_frechet", "ade", "fde"} <= set(registry.scores)
+
+
+def test_third_party_entry_points_and_a_broken_one(third_party, monkeypatch):
+    monkeypatch.delenv("FSN_STRICT_PLUGINS", raising=False)
+    with pytest.warns(UserWarning, match="skipped broken entry point broken = no_such_module_xyz"):
+        registry = build_registry()
+    assert registry.adapters["toy"].source.startswith("entry point toy = toy_adapter (toy-adapter)")
+    assert "zero" in registry.scores
+    assert [label for label, _ in registry.broken] == ["broken = no_such_module_xyz (toy-adapter)"]
+
+
+def test_strict_mode_makes_a_broken_entry_point_fatal(third_party, monkeypatch):
+    monkeypatch.setenv("FSN_STRICT_PLUGINS", "1")
+    with pytest.raises(PluginError, match="no_such_module_xyz"):
+        build_registry()
+
+
+def test_autoload_off_loads_only_builtins(third_party):
+    registry = build_registry(autoload=False)
+    assert registry.adapters == {} and "frechet" in registry.scores and registry.broken == []
+
+
+def test_incomplete_adapter_is_refused_with_the_missing_hooks():
+    class HalfAdapter:
+        @hookimpl
+        def fsn_spec(self, model):
+            return None
+
+        @hookimpl
+        def fsn_targets(self, model, batch):
+            return None
+
+    with pytest.raises(PluginError, match="missing required hooks: fsn_build_decoder, fsn_select_agents, "
+                                          "fsn_prediction, fsn_loss"):
+        AdapterManager(HalfAdapter())
+
+
+def test_adapter_with_a_wrong_hook_signature_is_refused():
+    class Wrong:
+        @hookimpl
+        def fsn_spec(self, model, extra):
+            return None
+
+    with pytest.raises(PluginError, match="adapter 'Wrong'"):
+        AdapterManager(Wrong())
+
+
+def test_unknown_adapter_name():
+    with pytest.raises(PluginError, match="adapter 'nope' is not installed; installed adapters: .*example"):
+        AdapterManager("nope")

@@ -1,0 +1,144 @@
+"""The protocol end to end on generated scenes: outputs, resume after a kill, and bad input at the CLI."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from fsn_plugin.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny_config(data: Path, out: Path, name: str = "tiny", **extra) -> Path:
+    config = {
+        "name": name, "seed": 0, "adapter": "example", "model": {"dim": 16, "heads": 2},
+        "data": {"train": str(data / "train" / "data"), "val": str(data / "val" / "data"),
+                 "map_dir": str(data / "map_files"), "workers": 1},
+        "horizons": {"table": [10, 20, 30], "it": [10, 20, 30], "labels": [10, 20, 30], "bank": [10, 20, 30]},
+        "train": {"epochs": 2, "batch_size": 16, "lr": 2e-3},
+        "apm": {"epochs": 2}, "fsn": {"epochs": 2},
+        "ablation": {"scores": ["frechet", "fde"], "kl": [True, False]},
+        "output": {"root": str(out), "plots": True, "scene_figures": 1},
+    }
+    for key, value in extra.items():
+        config[key].update(value)
+    path = out / f"{name}.yaml"
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def fsn(*args, **kwargs):
+    return subprocess.run([sys.executable, "-m", "fsn_plugin.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def finished(synthetic_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    done = fsn("run", tiny_config(synthetic_data, out), "--quiet")
+    assert done.returncode == 0, done.stderr
+    return out / "tiny", done.stdout
+
+
+def test_a_run_writes_tables_metrics_plots_and_manifest(finished):
+    run, stdout = finished
+    assert "| IT |" in stdout and "| IR |" in stdout and "| FSN |" in stdout
+    for name in ("table1.md", "table1.csv", "table2.md", "table2.csv", "metrics.csv", "results.json",
+                 "manifest.json", "fde_vs_horizon.png", "apm_histogram.png", "scene_0.png", "labels.pt"):
+        assert (run / name).is_file(), name
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["versions"]["torch"] and len(manifest["config_hash"]) == 16
+    stages = manifest["stages"]
+    assert all(entry["status"] == "done" for entry in stages.values())
+    assert {"data", "ir", "it10", "it20", "labels", "fsn_frechet_kl", "fsn_fde_kl", "fsn_nokl", "eval"} <= set(stages)
+    assert "it30" not in stages  # IT at F is the IR training
+    assert stages["data"]["records"]["train"] == {"read": 120, "kept": 120, "skipped": {}}
+    table2 = (run / "table2.md").read_text()
+    assert table2.count("| frechet |") == 2 and table2.count("| fde |") == 2
+    results = json.loads((run / "results.json").read_text())
+    # IT and IR at F are one model; FSN's fixed 30-step row is its own
+    assert results["table1"]["IT"]["30"] == results["table1"]["IR"]["30"]
+    assert results["table1"]["IR"]["10"]["count"] == 40  # one focal agent per val scene
+
+
+def test_rerun_of_a_finished_run_does_nothing_and_another_config_is_refused(finished, synthetic_data):
+    run, _ = finished
+    before = {p: p.stat().st_mtime_ns for p in run.rglob("*.pt")}
+    again = fsn("run", run.parent / "tiny.yaml", "--quiet")
+    assert again.returncode == 0
+    assert {p: p.stat().st_mtime_ns for p in run.rglob("*.pt")} == before
+    other = fsn("run", run.parent / "tiny.yaml", "-o", "seed=1", "--quiet")
+    assert other.returncode == 2 and "holds a run of another config" in other.stderr
+
+
+def test_a_killed_run_resumes_to_the_same_numbers(finished, synthetic_data, tmp_path):
+    run, _ = finished
+    config = tiny_config(synthetic_data, tmp_path)
+    process = subprocess.Popen([sys.executable, "-m", "fsn_plugin.cli", "run", str(config), "--quiet"], cwd=ROOT,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    manifest = tmp_path / "tiny" / "manifest.json"
+    deadline = time.time() + 240
+    while time.time() < deadline:  # kill in the middle of the FSN training, after an epoch checkpoint
+        try:
+            stage = json.loads(manifest.read_text())["stages"].get("fsn_frechet_kl", {})
+        except (OSError, ValueError):
+            stage = {}
+        if stage.get("epochs_done") == 1:
+            break
+        time.sleep(0.05)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert json.loads(manifest.read_text())["stages"]["fsn_frechet_kl"]["status"] == "running"
+    resumed = fsn("run", config, "--quiet")
+    assert resumed.returncode == 0, resumed.stderr
+    original = json.loads((run / "results.json").read_text())
+    again = json.loads((tmp_path / "tiny" / "results.json").read_text())
+    assert again["table1"] == original["table1"] and again["adaptive"] == original["adaptive"]
+
+
+def test_bad_input_is_one_line_and_exit_code_2(finished, synthetic_data, tmp_path, capsys):
+    run, _ = finished
+    config = tiny_config(synthetic_data, tmp_path, name="bad")
+    cases = [
+        (["run", config, "-o", "train.epoch=1"], "unknown key 'train.epoch'"),
+        (["run", config, "-o", "horizons.table=[5,40]"], "horizons.table: horizon 40 outside 1..30"),
+        (["run", config, "-o", "data.train=/no/such/folder"], "data.train: /no/such/folder is not a directory"),
+        (["run", config, "-o", "adapter=nonexistent"], "adapter 'nonexistent' is not installed"),
+        (["run", config, "-o", "model.depth=3"], "unknown key 'model.depth' for adapter 'example'"),
+        (["run", tmp_path / "missing.yaml"], "cannot read"),
+    ]
+    for args, message in cases:
+        assert main([str(a) for a in args]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "bad").exists()  # nothing was started for a refused config
+
+
+def test_a_corrupt_checkpoint_is_named_and_nothing_is_lost(finished, tmp_path, capsys):
+    import shutil
+
+    run, _ = finished
+    copy = tmp_path / "tiny"
+    shutil.copytree(run, copy)
+    config = yaml.safe_load((run.parent / "tiny.yaml").read_text())
+    config["output"]["root"] = str(tmp_path)
+    (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(config))
+    # the copied manifest carries the other root's hash: give it this config's hash
+    manifest = json.loads((copy / "manifest.json").read_text())
+    from fsn_plugin.config import config_hash, load_config
+
+    manifest["config_hash"] = config_hash(load_config(tmp_path / "tiny.yaml"))
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    (copy / "checkpoints" / "it10.pt").write_bytes(b"not a checkpoint")
+    files = sorted(p.relative_to(copy) for p in copy.rglob("*"))
+    assert main(["run", str(tmp_path / "tiny.yaml"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "it10.pt: corrupt or unreadable checkpoint" in err and len(err.splitlines()) == 1
+    assert sorted(p.relative_to(copy) for p in copy.rglob("*")) == files

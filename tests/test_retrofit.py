@@ -1,0 +1,143 @@
+"""retrofit(): hooks that leave the model alone, the bank and APM on the captured latent, the training terms."""
+import pytest
+import torch
+
+from fsn_example.model import ExampleNet
+from fsn_plugin.retrofit import retrofit
+from fsn_plugin.train import FSNTrainingMixin
+
+HORIZONS = (5, 10, 15, 20, 25, 30)
+
+
+def labels_for(batch):
+    g = torch.Generator().manual_seed(0)
+    labels = torch.tensor(HORIZONS)[torch.randint(0, 6, (batch.num_nodes,), generator=g)]
+    labels[::7] = -1
+    return labels
+
+
+def test_retrofit_leaves_the_models_own_outputs_unchanged(example_model, example_batch):
+    example_model.eval()
+    before = example_model(example_batch)
+    fsn = retrofit(example_model, "example", HORIZONS)
+    fsn(example_batch)
+    after = example_model(example_batch)
+    assert all(torch.equal(a, b) for a, b in zip(before, after))
+    assert fsn.backbone is example_model and fsn.fsn.adapted.tap.mode is None
+
+
+def test_warm_started_bank_reproduces_the_backbone(example_model, example_batch):
+    example_model.eval()
+    fsn = retrofit(example_model, "example", HORIZONS).eval()
+    fsn.fsn.warm_start_bank()
+    own = fsn.fsn.adapted.own_prediction(example_batch)
+    for h in HORIZONS:
+        out = fsn(example_batch, horizon=h)
+        assert torch.allclose(out.prediction.traj[:, :, :h], own.traj[:, :, :h], atol=1e-5)
+        assert torch.isnan(out.prediction.traj[:, :, h:]).all()
+        assert [g.horizon for g in out.groups] == [h]
+
+
+def test_adaptive_mode_follows_the_apm_and_coarse_banks_round_up(example_model, example_batch):
+    fsn = retrofit(example_model, "example", horizons=range(5, 31), bank_horizons=HORIZONS).eval()
+    out = fsn(example_batch)
+    chosen = out.horizon
+    assert torch.equal(chosen, fsn.fsn.apm.predict(out.latent))
+    reached = (~torch.isnan(out.prediction.traj[:, 0, :, 0])).sum(1)
+    assert torch.equal(reached, chosen)
+    assert {g.horizon for g in out.groups} <= set(HORIZONS)
+    for group in out.groups:
+        assert (chosen[group.index] <= group.horizon).all() and (chosen[group.index] > group.horizon - 5).all()
+    per_agent = torch.full((len(chosen),), 7)
+    assert fsn(example_batch, horizon=per_agent).groups[0].horizon == 10
+    with pytest.raises(ValueError, match="horizon: expected an int or"):
+        fsn(example_batch, horizon=torch.tensor([5, 10]))
+    with pytest.raises(ValueError, match="horizon: 31 outside"):
+        fsn(example_batch, horizon=31)
+
+
+def test_retrofit_rejects_horizons_beyond_the_backbone(example_model):
+    with pytest.raises(ValueError, match=r"horizons: \(5, 40\) must lie in 1..30"):
+        retrofit(example_model, "example", (5, 40))
+
+
+@pytest.mark.parametrize("route", ["all", "label", "apm"])
+def test_losses_are_the_sum_of_their_parts(example_model, example_batch, route):
+    fsn = retrofit(example_model, "example", HORIZONS)
+    terms = fsn.losses(example_batch, labels_for(example_batch), route=route, lambda_kl=0.5, apm_weight=0.3)
+    assert torch.allclose(terms["total"], terms["reg"] + terms["cls"] + 0.5 * terms["kl"] + 0.3 * terms["apm"])
+    assert torch.allclose(terms["dd"], terms["reg"] + terms["cls"])
+    assert terms["kl"] >= 0 and terms["apm"] > 0
+    terms["total"].backward()
+    assert example_model.encoder.norm.weight.grad is not None
+
+
+def test_kl_vanishes_when_every_agent_runs_at_its_label(example_model, example_batch):
+    fsn = retrofit(example_model, "example", HORIZONS)
+    terms = fsn.losses(example_batch, labels_for(example_batch), route="label")
+    assert terms["kl"].item() == 0.0
+
+
+class HostNet(ExampleNet):
+    """The user's model class, with its own training step (here: squared error on every mode)."""
+
+    def training_step(self, batch, batch_idx):
+        traj, logits = self(batch)
+        return {"loss": ((traj - batch.fut.unsqueeze(1)) ** 2).mean(), "extra": 1}
+
+
+class FSNHostNet(FSNTrainingMixin, HostNet):
+    def __init__(self):
+        super().__init__(dim=64)
+        self.attach_fsn("example", HORIZONS, lambda_kl=0.5)
+
+    def fsn_labels(self, batch):
+        return labels_for(batch)
+
+
+def test_mixin_adds_the_fsn_terms_to_the_hosts_own_loss(example_batch, monkeypatch):
+    torch.manual_seed(0)
+    host = FSNHostNet()
+    calls = []
+    original = host.encoder.forward
+    monkeypatch.setattr(host.encoder, "forward", lambda b: calls.append(1) or original(b))
+    out = host.training_step(example_batch, 0)
+    assert len(calls) == 1  # the backbone's forward ran once for both losses
+    parts = host.fsn_terms
+    assert out["extra"] == 1
+    assert torch.allclose(out["loss"], parts["own"] + parts["reg"] + parts["cls"] + 0.5 * parts["kl"])
+    assert torch.allclose(parts["own"], HostNet.training_step(host, example_batch, 0)["loss"])
+    assert "fsn.bank.decoders.5.traj.weight" in host.state_dict()  # the FSN parts are the host's submodules
+
+
+def test_mixin_in_a_lightning_module(example_samples):
+    lightning = pytest.importorskip("lightning")
+    from torch_geometric.loader import DataLoader
+
+    class LitNet(ExampleNet, lightning.LightningModule):
+        def training_step(self, batch, batch_idx):
+            traj, _ = self(batch)
+            return ((traj - batch.fut.unsqueeze(1)) ** 2).mean()
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=1e-3)
+
+    class FSNLitNet(FSNTrainingMixin, LitNet):
+        def __init__(self):
+            super().__init__(dim=64)
+            self.attach_fsn("example", HORIZONS, lambda_kl=0.5)
+            self.seen = []
+
+        def fsn_labels(self, batch):
+            return labels_for(batch)
+
+        def on_train_batch_end(self, outputs, batch, batch_idx):
+            self.seen.append((float(outputs["loss"]), {k: float(v) for k, v in self.fsn_terms.items()}))
+
+    module = FSNLitNet()
+    trainer = lightning.Trainer(max_steps=2, accelerator="cpu", logger=False, enable_checkpointing=False,
+                                enable_progress_bar=False, enable_model_summary=False)
+    trainer.fit(module, DataLoader(example_samples, batch_size=4))
+    assert len(module.seen) == 2
+    for loss, parts in module.seen:
+        assert loss == pytest.approx(parts["own"] + parts["reg"] + parts["cls"] + 0.5 * parts["kl"], rel=1e-5)
