@@ -4,8 +4,9 @@
 The DP runs on squared distances and takes one square root at the end (the same value, fewer roots).
 
 Two backends compute the same numbers:
-- ``numba`` (CPU): pairs of a chunk sit side by side in SIMD lanes and each row of the table is swept
-  once; chunks run in parallel on all cores. This is the fast path for labelling whole datasets.
+- ``numba`` (CPU): the pairs of a chunk are laid side by side, one SIMD lane each, and the table is
+  swept row by row with fixed-width inner loops; chunks run in parallel on all cores. The fast path for
+  labelling whole datasets.
 - ``torch`` (any device, CUDA included): the table is swept by anti-diagonals with whole-batch
   tensor operations.
 """
@@ -20,25 +21,32 @@ from fsn_plugin.score._curves import (CurvePairs, end_cells, pairwise_sq_dist, p
                                       prepare_pairs, read_cells, skew, wavefront)
 
 BACKENDS = ("auto", "numba", "torch")
-_LANES = 32  # pairs per SIMD chunk of the numba kernel
+_LANES = 16  # pairs per chunk of the numba kernel: fixed-width inner loops vectorise fully
 
 
 @numba.njit(parallel=True, boundscheck=False, error_model="numpy", cache=True)
 def _frechet_rows(x, y, rows, cols, out):  # pragma: no cover - compiled
-    """x [n, 2, B], y [m, 2, B], rows/cols [Q, B] query cells (-1: empty) -> out [Q, B] squared."""
-    n, m, total = x.shape[0], y.shape[0], x.shape[2]
+    """x [B, n, 2], y [B, m, 2], rows/cols [Q, B] query cells (-1: empty) -> out [Q, B] squared distances."""
+    total, n, m = x.shape[0], x.shape[1], y.shape[1]
     queries = rows.shape[0]
     for chunk in numba.prange((total + _LANES - 1) // _LANES):
         b0 = chunk * _LANES
         width = min(total, b0 + _LANES) - b0
-        table = np.empty((m, _LANES), x.dtype)  # row i of the DP table, one lane per pair
+        xs = np.zeros((n, 2, _LANES), x.dtype)  # the chunk's curves, one SIMD lane per pair
+        ys = np.zeros((m, 2, _LANES), x.dtype)
+        for b in range(width):
+            for i in range(n):
+                xs[i, 0, b], xs[i, 1, b] = x[b0 + b, i, 0], x[b0 + b, i, 1]
+            for j in range(m):
+                ys[j, 0, b], ys[j, 1, b] = y[b0 + b, j, 0], y[b0 + b, j, 1]
+        table = np.empty((m, _LANES), x.dtype)  # row i of the DP table
         corner = np.empty(_LANES, x.dtype)  # R[i-1, j-1] while row i is swept
         for i in range(n):
-            xi0, xi1 = x[i, 0, b0:b0 + width], x[i, 1, b0:b0 + width]
+            xi0, xi1 = xs[i, 0], xs[i, 1]
             if i == 0:
                 for j in range(m):
-                    yj0, yj1 = y[j, 0, b0:b0 + width], y[j, 1, b0:b0 + width]
-                    for b in range(width):
+                    yj0, yj1 = ys[j, 0], ys[j, 1]
+                    for b in range(_LANES):
                         dx, dy = xi0[b] - yj0[b], xi1[b] - yj1[b]
                         cost = dx * dx + dy * dy
                         if j > 0:
@@ -46,15 +54,16 @@ def _frechet_rows(x, y, rows, cols, out):  # pragma: no cover - compiled
                             cost = cost if cost > left else left
                         table[j, b] = cost
             else:
-                for b in range(width):
-                    dx, dy = xi0[b] - y[0, 0, b0 + b], xi1[b] - y[0, 1, b0 + b]
+                y00, y01 = ys[0, 0], ys[0, 1]
+                for b in range(_LANES):
+                    dx, dy = xi0[b] - y00[b], xi1[b] - y01[b]
                     cost, up = dx * dx + dy * dy, table[0, b]
                     corner[b] = up
                     table[0, b] = cost if cost > up else up
                 for j in range(1, m):
-                    yj0, yj1 = y[j, 0, b0:b0 + width], y[j, 1, b0:b0 + width]
+                    yj0, yj1 = ys[j, 0], ys[j, 1]
                     here, left = table[j], table[j - 1]
-                    for b in range(width):
+                    for b in range(_LANES):
                         dx, dy = xi0[b] - yj0[b], xi1[b] - yj1[b]
                         cost = dx * dx + dy * dy
                         up, lf, dg = here[b], left[b], corner[b]
@@ -70,8 +79,7 @@ def _frechet_rows(x, y, rows, cols, out):  # pragma: no cover - compiled
 
 
 def _numba_sq(pairs: CurvePairs, rows: Tensor, cols: Tensor) -> Tensor:
-    x = pairs.x.permute(1, 2, 0).contiguous().numpy()  # pairs innermost: one SIMD lane each
-    y = pairs.y.permute(1, 2, 0).contiguous().numpy()
+    x, y = pairs.x.contiguous().numpy(), pairs.y.contiguous().numpy()
     out = np.full(rows.shape, np.inf, dtype=x.dtype)
     _frechet_rows(x, y, rows.numpy(), cols.numpy(), out)
     return torch.from_numpy(out)
