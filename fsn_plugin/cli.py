@@ -13,7 +13,7 @@ from fsn_plugin.io import CheckpointError
 from fsn_plugin.plugins import PluginError
 
 USER_ERRORS = (ConfigError, DataError, PluginError, CheckpointError)
-DEMO_SCENES = {"train": 1500, "val": 300}
+DEMO_SCENES = {"train": 2000, "val": 400}
 
 
 def _run(config_source, overrides, quiet: bool) -> dict:

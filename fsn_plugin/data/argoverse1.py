@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from fsn_plugin.data.maps import city_index, find_city_map
-from fsn_plugin.data.scene import DataError, Scene
+from fsn_plugin.data.scene import DataError, ReadResult, Scene
 
 COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
 OBJECT_TYPES = ("AGENT", "AV", "OTHERS")
@@ -59,10 +59,14 @@ class Argoverse1Reader:
             raise DataError(folder, "missing data directory", "not a directory")
         return sorted(folder.glob("*.csv"), key=lambda p: (0, int(p.stem), "") if p.stem.isdigit() else (1, 0, p.stem))
 
-    def read(self, path: str | Path, skip=None) -> list[Scene]:
-        """The file's scene (one per file); errors raise :class:`DataError` (``skip`` is unused: a file
-        is one record)."""
-        return [self.read_scene(path)]
+    def read(self, path: str | Path, lenient: bool = False) -> ReadResult:
+        """The file's scene (a file is one record); a bad file raises, or is skipped when ``lenient``."""
+        try:
+            return ReadResult([self.read_scene(path)])
+        except DataError as error:
+            if not lenient:
+                raise
+            return ReadResult([], [error])
 
     def read_scene(self, path: str | Path) -> Scene:
         path = Path(path)
@@ -130,7 +134,7 @@ class Argoverse1Reader:
         valid = np.zeros((num_tracks, expected), dtype=bool)
         valid[track, step] = True
         now = positions[valid[:, self.num_observed - 1], self.num_observed - 1]
-        index = city_index(str(find_city_map(self.map_dir, city)))
+        index = city_index(str(find_city_map(self.map_dir, city, path)))
         lanes = index.lanes.subset(index.near(now, self.radius_m))
         focal = track_type == "AGENT"
         return Scene(dataset=self.dataset, source=str(path), scene_id=path.stem, city=city, timestamps=times,

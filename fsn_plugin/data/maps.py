@@ -139,8 +139,11 @@ def load_centerlines_npz(path: str | Path) -> LaneMap:
     return LaneMap.from_polylines(lane_ids, np.split(points.astype(np.float64), offsets[1:-1]))
 
 
-def find_city_map(map_dir: str | Path, city: str) -> Path:
-    """The map file of ``city`` in ``map_dir``: an official vector-map XML if present, else a centerline npz."""
+def find_city_map(map_dir: str | Path, city: str, source: str | Path) -> Path:
+    """The map file of ``city`` in ``map_dir``: an official vector-map XML if present, else a centerline npz.
+
+    Errors name ``source``, the file that asked for the city.
+    """
     map_dir = Path(map_dir)
     if not map_dir.is_dir():
         raise DataError(map_dir, "missing map directory", "not a directory")
@@ -152,7 +155,8 @@ def find_city_map(map_dir: str | Path, city: str) -> Path:
         return npz
     known = sorted({p.name.split("_")[2] for p in map_dir.glob("pruned_argoverse_*_vector_map.xml")}
                    | {p.name.split("_")[0] for p in map_dir.glob("*_centerlines.npz")})
-    raise DataError(map_dir, "unknown city", f"no map for city {city!r} (maps here: {', '.join(known) or 'none'})")
+    raise DataError(source, "unknown city", f"no map for city {city!r} in {map_dir} (maps there: "
+                                            f"{', '.join(known) or 'none'})")
 
 
 @functools.lru_cache(maxsize=16)

@@ -26,6 +26,22 @@ class DataError(ValueError):
 
 
 @dataclass
+class ReadResult:
+    """What a reader made of one file.
+
+    Attributes:
+        scenes: the scenes read.
+        skipped: records not turned into scenes, each with its reason (a window without an agent to
+            predict; with ``lenient``, a bad record).
+        notes: counts of repairs made, e.g. ``{"duplicate rows removed": 12}``.
+    """
+
+    scenes: list
+    skipped: list = field(default_factory=list)
+    notes: dict = field(default_factory=dict)
+
+
+@dataclass
 class LaneMap:
     """Lane centerlines with their attributes and topology (indices are local to this map).
 

@@ -4,7 +4,7 @@ name: demo
 seed: 0
 device: cpu
 adapter: example
-model: {dim: 48, heads: 4}
+model: {dim: 64, heads: 4}
 data:
   format: argoverse1
   train: ${FSN_DEMO_DATA:-runs/demo-data}/train/data
@@ -16,8 +16,8 @@ horizons:
   it: [5, 10, 15, 20, 25, 30]
   labels: [5, 10, 15, 20, 25, 30]
   bank: [5, 10, 15, 20, 25, 30]
-train: {epochs: 6, batch_size: 32, lr: 2.0e-3}
+train: {epochs: 12, batch_size: 32, lr: 2.0e-3}
 labels: {source: it, score: frechet, reduction: min}
 apm: {epochs: 15}
-fsn: {epochs: 6, lambda_kl: 0.5, route: all}
+fsn: {epochs: 8, lambda_kl: 0.5, route: all}
 ablation: {scores: [frechet, fde, ade], kl: [true, false]}

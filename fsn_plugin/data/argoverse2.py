@@ -1,0 +1,138 @@
+"""Argoverse 2 motion-forecasting scenarios: ``<split>/<id>/scenario_<id>.parquet`` + ``log_map_archive_<id>.json``.
+
+110 steps at 10 Hz (50 observed + 60 future; the test split holds the 50 observed only). Object
+categories: 0 fragment, 1 unscored, 2 scored, 3 focal; the ego vehicle's track id is ``AV``. Each
+scenario carries its own vector map; lanes keep ``is_intersection``, successors and neighbours
+(Argoverse 2 has no turn-direction or traffic-control attributes). Reading the parquet needs pyarrow.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from fsn_plugin.data.maps import LaneIndex
+from fsn_plugin.data.scene import DataError, LaneMap, ReadResult, Scene
+
+COLUMNS = ("track_id", "object_type", "object_category", "timestep", "position_x", "position_y", "heading",
+           "velocity_x", "velocity_y", "focal_track_id", "city", "start_timestamp")
+
+
+def load_log_map(path: Path) -> LaneMap:
+    """The lane segments of a scenario's ``log_map_archive_<id>.json``."""
+    try:
+        segments = json.loads(path.read_text())["lane_segments"]
+    except (OSError, ValueError, KeyError) as error:
+        raise DataError(path, "unreadable map", repr(error)) from None
+    ids = [int(k) for k in segments]
+    local = {lane_id: k for k, lane_id in enumerate(ids)}
+    polylines, intersection, successors, left, right = [], [], [], [], []
+    for k, lane_id in enumerate(ids):
+        segment = segments[str(lane_id)]
+        try:
+            polylines.append(np.array([[p["x"], p["y"]] for p in segment["centerline"]], dtype=np.float64))
+        except (KeyError, TypeError):
+            raise DataError(path, "bad lane segment", f"lane {lane_id}: no centerline points") from None
+        intersection.append(int(bool(segment.get("is_intersection", False))))
+        successors.extend((k, local[s]) for s in segment.get("successors", []) if s in local)
+        left.append(local.get(segment.get("left_neighbor_id"), -1))
+        right.append(local.get(segment.get("right_neighbor_id"), -1))
+    return LaneMap.from_polylines(ids, polylines, is_intersection=np.array(intersection, dtype=np.int8),
+                                  successors=np.array(successors, dtype=np.int64).reshape(-1, 2),
+                                  left_neighbor=np.array(left, dtype=np.int64),
+                                  right_neighbor=np.array(right, dtype=np.int64))
+
+
+class Argoverse2Reader:
+    """Read Argoverse 2 scenarios into :class:`~fsn_plugin.data.scene.Scene` s.
+
+    Args:
+        radius_m: keep lanes with a point within this distance of a track at the last observed step.
+        num_observed, num_future: 50 and 60; a scenario holds either all of them or (test split) the
+            observed steps only.
+        map_dir: unused (each scenario has its own map); accepted so all readers share one signature.
+    """
+
+    dataset = "argoverse2"
+
+    def __init__(self, radius_m: float = 50.0, num_observed: int = 50, num_future: int = 60,
+                 map_dir: str | Path | None = None) -> None:
+        self.radius_m, self.num_observed, self.num_future = radius_m, num_observed, num_future
+
+    def files(self, folder: str | Path) -> list[Path]:
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise DataError(folder, "missing data directory", "not a directory")
+        return sorted(folder.glob("*/scenario_*.parquet"))
+
+    def read(self, path: str | Path, lenient: bool = False) -> ReadResult:
+        """The scenario of one parquet file (a file is one record)."""
+        try:
+            return ReadResult([self.read_scene(path)])
+        except DataError as error:
+            if not lenient:
+                raise
+            return ReadResult([], [error])
+
+    def read_scene(self, path: str | Path) -> Scene:
+        path = Path(path)
+        try:
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise DataError(path, "missing dependency", "reading Argoverse 2 needs pyarrow "
+                                                         "(pip install 'fsn-plugin[av2]')") from None
+        try:
+            table = pq.read_table(path)
+        except (OSError, ValueError) as error:
+            raise DataError(path, "unreadable file", str(error)) from None
+        missing = [c for c in COLUMNS if c not in table.column_names]
+        if missing:
+            raise DataError(path, "missing column", ", ".join(missing))
+        data = {c: table.column(c).to_numpy(zero_copy_only=False) for c in COLUMNS}
+        step = data["timestep"].astype(np.int64)
+        full = self.num_observed + self.num_future
+        if step.min() < 0 or step.max() >= full:
+            raise DataError(path, "bad timestep", f"timesteps span {step.min()}..{step.max()}, expected 0..{full - 1}")
+        steps = full if step.max() >= self.num_observed else self.num_observed
+        if len(np.unique(step)) < steps:
+            raise DataError(path, "too few steps", f"{len(np.unique(step))} distinct timesteps, expected {steps}")
+        xy = np.stack([data["position_x"], data["position_y"]], 1).astype(np.float64)
+        bad = np.flatnonzero(~np.isfinite(xy).all(1))
+        if len(bad):
+            raise DataError(path, "non-finite value", f"row {bad[0]}: position {xy[bad[0]].tolist()}")
+        ids, track = np.unique(data["track_id"].astype(str), return_inverse=True)
+        key = track * steps + step
+        if len(np.unique(key)) != len(key):
+            _, first, counts = np.unique(key, return_index=True, return_counts=True)
+            row = first[np.flatnonzero(counts > 1)[0]]
+            raise DataError(path, "duplicate row", f"row {row}: track {data['track_id'][row]} at timestep {step[row]}")
+        focal_id = str(data["focal_track_id"][0])
+        if focal_id not in ids:
+            raise DataError(path, "no focal agent", f"focal_track_id {focal_id} has no rows")
+        n = len(ids)
+        positions = np.full((n, steps, 2), np.nan)
+        positions[track, step] = xy
+        valid = np.zeros((n, steps), dtype=bool)
+        valid[track, step] = True
+        heading = np.full((n, steps), np.nan)
+        heading[track, step] = data["heading"]
+        velocity = np.full((n, steps, 2), np.nan)
+        velocity[track, step] = np.stack([data["velocity_x"], data["velocity_y"]], 1)
+        category = np.zeros(n, dtype=np.int64)
+        category[track] = data["object_category"]
+        kinds = np.empty(n, dtype=object)
+        kinds[track] = data["object_type"].astype(str)
+        map_file = path.parent / f"log_map_archive_{path.stem.removeprefix('scenario_')}.json"
+        if not map_file.exists():
+            raise DataError(path, "unknown map", f"no {map_file.name} beside the scenario")
+        lanes = load_log_map(map_file)
+        now = positions[valid[:, self.num_observed - 1], self.num_observed - 1]
+        lanes = lanes.subset(LaneIndex(lanes).near(now, self.radius_m))
+        av = np.flatnonzero(ids == "AV")
+        stamps = float(data["start_timestamp"][0]) * 1e-9 + np.arange(steps) * 0.1
+        return Scene(dataset=self.dataset, source=str(path), scene_id=path.stem.removeprefix("scenario_"),
+                     city=str(data["city"][0]), timestamps=stamps, num_observed=self.num_observed, track_ids=ids,
+                     object_types=kinds.astype(str), positions=positions, valid=valid, focal=category == 3,
+                     scored=category >= 2, av_index=int(av[0]) if len(av) else -1, lanes=lanes, heading=heading,
+                     velocity=velocity)

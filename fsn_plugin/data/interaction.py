@@ -1,0 +1,329 @@
+"""INTERACTION: recorded track files cut into 10 + 30 frame windows, challenge case files, Lanelet2 maps.
+
+Track files (``recorded_trackfiles/<LOCATION>/vehicle_tracks_NNN.csv``, ``pedestrian_tracks_NNN.csv``):
+``track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy[,psi_rad,length,width]`` at 100 ms per frame; every
+window of ``num_observed + num_future`` frames (stride ``window_stride``) with at least one vehicle tracked
+throughout is a scene, its fully tracked vehicles the agents to predict.
+
+Case files (``<split>/<LOCATION>_<split>.csv``) add a leading ``case_id``; each case is a scene. Rows
+repeated verbatim (some public copies hold every row twice) are removed and counted; ``track_to_predict``
+and ``interesting_agent`` mark the agents to predict and the focal one when present.
+
+Maps (``<map_dir>/<LOCATION>.osm_xy`` in metres, else ``<LOCATION>.osm`` in lat/lon): Lanelet2 OSM XML.
+A node with ``x``/``y`` attributes is read in metres; one with ``lat``/``lon`` is projected with UTM about the
+origin (0, 0), as the dataset's own tools do. A lanelet's centerline is the mean of its two bounds
+resampled to a common point count; lanelet B succeeds A when A's bounds end at the nodes where B's begin.
+The XML is parsed here rather than with the ``lanelet2`` package: these few operations need no C++
+dependency, and the tests use ``lanelet2`` (when installed) as the reference for them.
+"""
+from __future__ import annotations
+
+import functools
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from fsn_plugin.data.maps import LaneIndex
+from fsn_plugin.data.scene import DataError, LaneMap, ReadResult, Scene
+
+TRACK_COLUMNS = ("track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy")
+OPTIONAL_COLUMNS = ("psi_rad", "length", "width")
+SPLITS = ("train", "val", "test")
+
+# WGS84 and the UTM constants of the Krüger series (Karney 2011, to third order in n)
+_A, _F, _K0 = 6378137.0, 1 / 298.257223563, 0.9996
+_N = _F / (2 - _F)
+_RECTIFYING = _A / (1 + _N) * (1 + _N ** 2 / 4 + _N ** 4 / 64)
+_ALPHA = (_N / 2 - 2 * _N ** 2 / 3 + 5 * _N ** 3 / 16, 13 * _N ** 2 / 48 - 3 * _N ** 3 / 5, 61 * _N ** 3 / 240)
+_E = 2 * math.sqrt(_N) / (1 + _N)
+
+
+def utm(lat_deg: np.ndarray, lon_deg: np.ndarray, zone: int) -> tuple[np.ndarray, np.ndarray]:
+    """UTM easting and northing (m, northern hemisphere convention) in ``zone``."""
+    lat, lon = np.radians(lat_deg), np.radians(lon_deg) - math.radians(zone * 6 - 183)
+    t = np.sinh(np.arctanh(np.sin(lat)) - _E * np.arctanh(_E * np.sin(lat)))
+    xi, eta = np.arctan2(t, np.cos(lon)), np.arctanh(np.sin(lon) / np.sqrt(1 + t ** 2))
+    east, north = eta.copy(), xi.copy()
+    for j, alpha in enumerate(_ALPHA, start=1):
+        east += alpha * np.cos(2 * j * xi) * np.sinh(2 * j * eta)
+        north += alpha * np.sin(2 * j * xi) * np.cosh(2 * j * eta)
+    return 500_000.0 + _K0 * _RECTIFYING * east, _K0 * _RECTIFYING * north
+
+
+def project_from_origin(lat: np.ndarray, lon: np.ndarray, lat0: float = 0.0, lon0: float = 0.0):
+    """Metres from the origin's UTM position, in the origin's UTM zone (INTERACTION: origin (0, 0))."""
+    zone = int((lon0 + 180) // 6) + 1
+    x0, y0 = utm(np.array(lat0), np.array(lon0), zone)
+    x, y = utm(np.asarray(lat, dtype=np.float64), np.asarray(lon, dtype=np.float64), zone)
+    return x - x0, y - y0
+
+
+def _resample(line: np.ndarray, count: int) -> np.ndarray:
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    where = np.linspace(0.0, arc[-1], count)
+    return np.stack([np.interp(where, arc, line[:, 0]), np.interp(where, arc, line[:, 1])], 1)
+
+
+@functools.lru_cache(maxsize=32)
+def load_lanelet_map(path: str) -> LaneMap:
+    """Lanelet centerlines and successors of a Lanelet2 OSM map (``.osm`` or ``.osm_xy``)."""
+    try:
+        root = ET.parse(path).getroot()
+    except (OSError, ET.ParseError) as error:
+        raise DataError(path, "unreadable map", str(error)) from None
+    ids, points = [], []
+    for node in root.iter("node"):
+        attrs = node.attrib
+        try:
+            ids.append(attrs["id"])
+            points.append((float(attrs["x"]), float(attrs["y"])) if "x" in attrs else
+                          (float(attrs["lat"]), float(attrs["lon"])))
+        except (KeyError, ValueError):
+            raise DataError(path, "bad map node", f"node {attrs}") from None
+    points = np.array(points, dtype=np.float64).reshape(-1, 2)
+    metric = root.find("node") is not None and "x" in root.find("node").attrib
+    if not metric and len(points):
+        points = np.stack(project_from_origin(points[:, 0], points[:, 1]), 1)
+    where = {node_id: k for k, node_id in enumerate(ids)}
+    ways = {}
+    for way in root.iter("way"):
+        try:
+            ways[way.attrib["id"]] = [where[nd.attrib["ref"]] for nd in way.iter("nd")]
+        except KeyError as error:
+            raise DataError(path, "bad map way", f"way {way.attrib.get('id')}: unknown node {error}") from None
+    lane_ids, polylines, bounds = [], [], []
+    for relation in root.iter("relation"):
+        tags = {t.attrib.get("k"): t.attrib.get("v") for t in relation.iter("tag")}
+        if tags.get("type") != "lanelet":
+            continue
+        roles = {m.attrib.get("role"): m.attrib.get("ref") for m in relation.iter("member")}
+        if roles.get("left") not in ways or roles.get("right") not in ways:
+            raise DataError(path, "bad lanelet", f"relation {relation.attrib.get('id')}: left/right way missing")
+        left, right = list(ways[roles["left"]]), list(ways[roles["right"]])
+        if len(left) < 2 or len(right) < 2:
+            raise DataError(path, "bad lanelet", f"relation {relation.attrib.get('id')}: a bound has < 2 nodes")
+        lp, rp = points[left], points[right]
+        if np.linalg.norm(lp[0] - rp[0]) + np.linalg.norm(lp[-1] - rp[-1]) > \
+                np.linalg.norm(lp[0] - rp[-1]) + np.linalg.norm(lp[-1] - rp[0]):
+            right, rp = right[::-1], rp[::-1]  # the bounds run the same way
+        direction, side = lp[-1] - lp[0], (lp.mean(0) - rp.mean(0))
+        if direction[0] * side[1] - direction[1] * side[0] < 0:  # "left" lies right of travel: drive the other way
+            left, right, lp, rp = left[::-1], right[::-1], lp[::-1], rp[::-1]
+        count = max(len(lp), len(rp))
+        lane_ids.append(int(relation.attrib["id"]))
+        polylines.append((_resample(lp, count) + _resample(rp, count)) / 2)
+        bounds.append((left[0], right[0], left[-1], right[-1]))
+    starts = {}
+    for k, (left0, right0, _, _) in enumerate(bounds):
+        starts.setdefault((left0, right0), []).append(k)
+    successors = [(k, j) for k, (_, _, left1, right1) in enumerate(bounds) for j in starts.get((left1, right1), [])]
+    return LaneMap.from_polylines(lane_ids, polylines, successors=np.array(successors, dtype=np.int64).reshape(-1, 2))
+
+
+def _columns(path: Path) -> tuple[list[str], list[list[str]]]:
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as error:
+        raise DataError(path, "unreadable file", str(error)) from None
+    if not lines:
+        raise DataError(path, "empty file", "no header")
+    header = [h.strip() for h in lines[0].split(",")]
+    rows = [line.split(",") for line in lines[1:] if line.strip()]
+    bad = next((i for i, r in enumerate(rows) if len(r) != len(header)), None)
+    if bad is not None:
+        raise DataError(path, "bad row", f"line {bad + 2}: {len(rows[bad])} fields, header has {len(header)}")
+    return header, rows
+
+
+def _floats(path: Path, name: str, values, lines, optional: bool = False) -> np.ndarray:
+    out = np.empty(len(values))
+    for k, value in enumerate(values):
+        text = value.strip()
+        if optional and not text:
+            out[k] = np.nan
+            continue
+        try:
+            out[k] = float(text)
+        except ValueError:
+            raise DataError(path, "non-numeric value", f"line {lines[k]}: {name}={value!r}") from None
+        if not optional and not math.isfinite(out[k]):
+            raise DataError(path, "non-finite value", f"line {lines[k]}: {name}={value!r}")
+    return out
+
+
+class InteractionReader:
+    """Read INTERACTION track files or case files into :class:`~fsn_plugin.data.scene.Scene` s.
+
+    Args:
+        map_dir: folder of ``<LOCATION>.osm_xy`` / ``<LOCATION>.osm`` maps.
+        radius_m: keep lanes with a point within this distance of an agent at the last observed frame.
+        num_observed, num_future: 10 and 30 frames; test case files hold the observed frames only.
+        window_stride: frames between the starts of consecutive track-file windows.
+        location: the map to use for every file (default: from the file's name or folder).
+    """
+
+    dataset = "interaction"
+
+    def __init__(self, map_dir: str | Path, radius_m: float = 50.0, num_observed: int = 10, num_future: int = 30,
+                 window_stride: int = 10, location: str | None = None) -> None:
+        self.map_dir, self.radius_m = Path(map_dir), radius_m
+        self.num_observed, self.num_future = num_observed, num_future
+        self.window_stride, self.location = window_stride, location
+
+    def files(self, folder: str | Path) -> list[Path]:
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise DataError(folder, "missing data directory", "not a directory")
+        return sorted(folder.rglob("*.csv"))
+
+    def _location(self, path: Path, case_file: bool) -> str:
+        if self.location:
+            return self.location
+        if case_file:
+            stem = path.stem
+            for split in SPLITS:
+                stem = stem.removesuffix(f"_{split}")
+            return stem
+        return path.parent.name
+
+    def _lanes(self, location: str, path: Path) -> LaneMap:
+        for suffix in (".osm_xy", ".osm"):
+            candidate = self.map_dir / f"{location}{suffix}"
+            if candidate.exists():
+                return load_lanelet_map(str(candidate))
+        raise DataError(path, "unknown map", f"no {location}.osm_xy or {location}.osm in {self.map_dir}")
+
+    def read(self, path: str | Path, lenient: bool = False) -> ReadResult:
+        path = Path(path)
+        header, rows = _columns(path)
+        case_file = "case_id" in header
+        missing = [c for c in ("case_id",) * case_file + TRACK_COLUMNS if c not in header]
+        if missing:
+            raise DataError(path, "missing column", ", ".join(missing))
+        lanes = self._lanes(self._location(path, case_file), path)
+        index = LaneIndex(lanes)
+        if case_file:
+            return self._cases(path, header, rows, lanes, index, lenient)
+        return self._windows(path, header, rows, lanes, index)
+
+    def _table(self, path: Path, header: list[str], rows: list[list[str]], lines: list[int]) -> dict:
+        """Typed columns of rows (``lines`` are their 1-based line numbers)."""
+        columns = dict(zip(header, zip(*rows))) if rows else {h: () for h in header}
+        table = {name: _floats(path, name, columns[name], lines) for name in ("frame_id", "timestamp_ms", "x", "y")}
+        for name in ("vx", "vy") + OPTIONAL_COLUMNS:
+            table[name] = _floats(path, name, columns[name], lines, optional=True) if name in columns \
+                else np.full(len(rows), np.nan)
+        table["track_id"] = np.array([t.strip() for t in columns["track_id"]])
+        table["agent_type"] = np.array([t.strip() for t in columns["agent_type"]])
+        for flag in ("track_to_predict", "interesting_agent"):
+            if flag in columns:
+                table[flag] = _floats(path, flag, columns[flag], lines, optional=True)
+        return table
+
+    def _scene(self, path: Path, scene_id: str, city: str, table: dict, first_frame: int, steps: int,
+               scored_override: np.ndarray | None, lanes: LaneMap, index: LaneIndex) -> Scene:
+        """One scene from the rows of ``table`` in frames first_frame .. first_frame + steps - 1."""
+        step = (table["frame_id"] - first_frame).astype(np.int64)
+        ids, track = np.unique(table["track_id"], return_inverse=True)
+        n = len(ids)
+        positions = np.full((n, steps, 2), np.nan)
+        positions[track, step] = np.stack([table["x"], table["y"]], 1)
+        valid = np.zeros((n, steps), dtype=bool)
+        valid[track, step] = True
+        heading = np.full((n, steps), np.nan)
+        heading[track, step] = table["psi_rad"]
+        velocity = np.full((n, steps, 2), np.nan)
+        velocity[track, step] = np.stack([table["vx"], table["vy"]], 1)
+        size = np.full((n, 2), np.nan)
+        size[track] = np.stack([table["length"], table["width"]], 1)
+        kinds = np.empty(n, dtype=object)
+        kinds[track] = table["agent_type"]
+        if scored_override is not None:
+            scored = np.zeros(n, dtype=bool)
+            scored[track] = scored_override
+        else:  # vehicles tracked over the whole window
+            scored = valid.all(1) & np.isin(kinds.astype(str), ["car", "truck", "bus", "vehicle"])
+        focal = np.zeros(n, dtype=bool)
+        if "interesting_agent" in table:
+            focal[track] = table["interesting_agent"] == 1
+        if not focal.any() and scored.any():
+            focal[np.flatnonzero(scored)[0]] = True
+        now = positions[valid[:, self.num_observed - 1], self.num_observed - 1]
+        stamps = (first_frame + np.arange(steps)) * 0.1
+        return Scene(dataset=self.dataset, source=str(path), scene_id=scene_id, city=city, timestamps=stamps,
+                     num_observed=self.num_observed, track_ids=ids, object_types=kinds.astype(str),
+                     positions=positions, valid=valid, focal=focal, scored=scored, av_index=-1,
+                     lanes=lanes.subset(index.near(now, self.radius_m)), heading=heading, velocity=velocity,
+                     size=size)
+
+    def _cases(self, path, header, rows, lanes, index, lenient) -> ReadResult:
+        location = self._location(path, True)
+        position = header.index("case_id")
+        order: dict[str, list[int]] = {}
+        for k, row in enumerate(rows):
+            order.setdefault(row[position].strip(), []).append(k)
+        result = ReadResult([], [], {})
+        removed = 0
+        for case, members in order.items():
+            try:
+                unique, seen = [], {}
+                for k in members:
+                    key = tuple(v.strip() for v in rows[k])
+                    ident = (rows[k][header.index("track_id")].strip(), rows[k][header.index("frame_id")].strip())
+                    if ident in seen:
+                        if seen[ident] != key:
+                            raise DataError(path, "duplicate row", f"line {k + 2}: track {ident[0]} frame {ident[1]} "
+                                                                   f"of case {case} differs from an earlier row")
+                        removed += 1
+                        continue
+                    seen[ident] = key
+                    unique.append(k)
+                table = self._table(path, header, [rows[k] for k in unique], [k + 2 for k in unique])
+                frames = np.unique(table["frame_id"])
+                first, span = int(frames[0]), int(frames[-1] - frames[0]) + 1
+                expected = (self.num_observed + self.num_future, self.num_observed)
+                if span not in expected:
+                    raise DataError(path, "too few steps" if span < expected[0] else "too many steps",
+                                    f"case {case}: frames span {span}, expected {expected[0]} (or {expected[1]} "
+                                    "for test cases)")
+                override = table["track_to_predict"] == 1 if "track_to_predict" in table else None
+                scene = self._scene(path, f"{location}_{case}", location, table, first, span, override, lanes, index)
+                if not scene.scored.any():
+                    raise DataError(path, "no agent to predict", f"case {case}")
+                result.scenes.append(scene)
+            except DataError as error:
+                if not lenient:
+                    raise
+                result.skipped.append(error)
+        if removed:
+            result.notes["duplicate rows removed"] = removed
+        return result
+
+    def _windows(self, path, header, rows, lanes, index) -> ReadResult:
+        location = self._location(path, False)
+        table = self._table(path, header, rows, list(range(2, len(rows) + 2)))
+        key = np.char.add(np.char.add(table["track_id"], "/"), table["frame_id"].astype(np.int64).astype(str))
+        unique, first = np.unique(key, return_index=True)
+        if len(unique) != len(key):
+            dup = np.setdiff1d(np.arange(len(key)), first)[0]
+            raise DataError(path, "duplicate row", f"line {dup + 2}: track {table['track_id'][dup]} at frame "
+                                                   f"{int(table['frame_id'][dup])} appears twice")
+        length = self.num_observed + self.num_future
+        result = ReadResult([], [], {})
+        if not len(rows):
+            raise DataError(path, "too few steps", "no rows")
+        low, high = int(table["frame_id"].min()), int(table["frame_id"].max())
+        if high - low + 1 < length:
+            raise DataError(path, "too few steps", f"frames {low}..{high} hold no window of {length}")
+        for start in range(low, high - length + 2, self.window_stride):
+            inside = (table["frame_id"] >= start) & (table["frame_id"] < start + length)
+            part = {name: values[inside] for name, values in table.items()}
+            scene = self._scene(path, f"{location}_{path.stem}_{start}", location, part, start, length, None, lanes,
+                                index)
+            if scene.scored.any():
+                result.scenes.append(scene)
+            else:
+                result.skipped.append(DataError(path, "no agent to predict", f"window from frame {start}"))
+        return result

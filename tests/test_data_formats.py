@@ -1,0 +1,304 @@
+"""Reader formats on fixtures, every bad-input case, lenient counting, and the crash-safe cache."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fsn_plugin.data.argoverse1 import Argoverse1Reader
+from fsn_plugin.data.cache import SceneCache, make_reader, prepare
+from fsn_plugin.data.interaction import InteractionReader
+from fsn_plugin.data.maps import load_vector_map_xml
+from fsn_plugin.data.scene import DataError, Scene
+
+VECTOR_MAP = """<?xml version="1.0" encoding="UTF-8"?>
+<ArgoverseVectorMap>
+ <node id="0" x="0.0" y="0.0" />
+ <node id="1" x="10.0" y="0.0" height="1.5" />
+ <node id="2" x="20.0" y="0.0" />
+ <node id="3" x="0.0" y="3.5" />
+ <node id="4" x="10.0" y="3.5" />
+ <node id="5" x="20.0" y="10.0" />
+ <way lane_id="100">
+  <tag k="has_traffic_control" v="False" /><tag k="turn_direction" v="NONE" /><tag k="is_intersection" v="False" />
+  <tag k="l_neighbor_id" v="101" /><tag k="r_neighbor_id" v="None" />
+  <nd ref="0" /><nd ref="1" />
+  <tag k="successor" v="102" /><tag k="successor" v="103" />
+ </way>
+ <way lane_id="101">
+  <tag k="l_neighbor_id" v="None" /><tag k="r_neighbor_id" v="100" /><tag k="turn_direction" v="NONE" />
+  <tag k="is_intersection" v="False" /><tag k="has_traffic_control" v="False" />
+  <nd ref="3" /><nd ref="4" />
+ </way>
+ <way lane_id="102">
+  <tag k="has_traffic_control" v="True" /><tag k="turn_direction" v="NONE" /><tag k="is_intersection" v="True" />
+  <tag k="l_neighbor_id" v="None" /><tag k="r_neighbor_id" v="None" />
+  <nd ref="1" /><nd ref="2" /><tag k="predecessor" v="100" />
+ </way>
+ <way lane_id="103">
+  <tag k="has_traffic_control" v="True" /><tag k="turn_direction" v="LEFT" /><tag k="is_intersection" v="True" />
+  <tag k="l_neighbor_id" v="None" /><tag k="r_neighbor_id" v="None" />
+  <nd ref="1" /><nd ref="5" /><tag k="predecessor" v="100" /><tag k="successor" v="999" />
+ </way>
+</ArgoverseVectorMap>
+"""
+
+
+def test_official_vector_map_xml(tmp_path):
+    path = tmp_path / "pruned_argoverse_TST_00001_vector_map.xml"
+    path.write_text(VECTOR_MAP)
+    lanes = load_vector_map_xml(path)
+    k = {int(i): n for n, i in enumerate(lanes.lane_ids)}
+    assert np.allclose(lanes.centerline(k[103]), [[10, 0], [20, 10]])
+    assert lanes.turn_direction[k[103]] == 1 and lanes.is_intersection[k[102]] == 1
+    assert lanes.traffic_control.tolist() == [0, 0, 1, 1]
+    edges = {(int(lanes.lane_ids[a]), int(lanes.lane_ids[b])) for a, b in lanes.successors}
+    assert edges == {(100, 102), (100, 103)}  # successor 999 is not in the map
+    assert lanes.left_neighbor[k[100]] == k[101] and lanes.right_neighbor[k[101]] == k[100]
+    assert lanes.right_neighbor[k[100]] == -1
+
+
+@pytest.mark.parametrize("edit, reason", [
+    (lambda s: s.replace('v="LEFT"', 'v="UTURN"'), "bad lane attribute"),
+    (lambda s: s.replace('<nd ref="5" />', '<nd ref="77" />'), "bad map way"),
+    (lambda s: s.replace('v="True" /><tag k="turn_direction" v="NONE"', 'v="yes" /><tag k="turn_direction" v="NONE"'),
+     "bad lane attribute"),
+    (lambda s: s[:200], "unreadable map"),
+])
+def test_bad_vector_maps(tmp_path, edit, reason):
+    path = tmp_path / "pruned_argoverse_TST_00001_vector_map.xml"
+    path.write_text(edit(VECTOR_MAP))
+    with pytest.raises(DataError, match=reason):
+        load_vector_map_xml(path)
+
+
+@pytest.fixture
+def av1_file(synthetic_data, tmp_path):
+    """A copy of one generated sequence and its map folder, to be damaged by a test."""
+    shutil.copytree(synthetic_data / "map_files", tmp_path / "maps")
+    path = tmp_path / "seq" / "7.csv"
+    path.parent.mkdir()
+    shutil.copy(synthetic_data / "train" / "data" / "7.csv", path)
+    return path, Argoverse1Reader(tmp_path / "maps")
+
+
+def rewrite(path: Path, edit) -> None:
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(edit(lines)) + "\n")
+
+
+@pytest.mark.parametrize("edit, reason, where", [
+    (lambda ls: [",".join(l.split(",")[:3] + l.split(",")[4:]) for l in ls], "missing column", "X"),
+    (lambda ls: ls[:5] + [ls[5].replace(ls[5].split(",")[4], "abc")] + ls[6:], "non-numeric value", "line 6: Y='abc'"),
+    (lambda ls: ls[:3] + [ls[3].replace(ls[3].split(",")[3], "nan")] + ls[4:], "non-finite value", "line 4: X="),
+    (lambda ls: ls[:9] + [ls[8]] + ls[9:], "duplicate row", "lines 9 and 10"),
+    (lambda ls: [l for l in ls if not l.startswith(ls[-1].split(",")[0])], "too few steps", "49 distinct"),
+    (lambda ls: [l.replace(",AGENT,", ",OTHERS,") for l in ls], "no focal agent", "0 AGENT"),
+    (lambda ls: [ls[0]] + [l.replace(",SYN", ",XYZ") for l in ls[1:]], "unknown city", "'XYZ'"),
+    (lambda ls: ls[:4] + [ls[4] + ",extra"] + ls[5:], "bad row", "line 5"),
+])
+def test_argoverse1_bad_input_names_file_row_and_problem(av1_file, edit, reason, where):
+    path, reader = av1_file
+    rewrite(path, edit)
+    with pytest.raises(DataError) as caught:
+        reader.read_scene(path)
+    assert caught.value.reason == reason and str(path) in str(caught.value) and where in str(caught.value)
+
+
+def test_argoverse1_unreadable_map_and_test_split(av1_file, tmp_path):
+    path, reader = av1_file
+    scene = reader.read_scene(path)
+    stamps = sorted({float(line.split(",")[0]) for line in path.read_text().splitlines()[1:]})
+    rewrite(path, lambda ls: ls[:1] + [l for l in ls[1:] if float(l.split(",")[0]) <= stamps[19]])
+    test_scene = Argoverse1Reader(reader.map_dir, with_future=False).read_scene(path)
+    assert test_scene.num_steps == 20 and not test_scene.has_future
+    seen = scene.valid[:, :20].any(1)  # tracks of the test file are those seen in the first 20 steps
+    assert np.array_equal(test_scene.positions, scene.positions[seen, :20], equal_nan=True)
+    with pytest.raises(DataError, match="too few steps: 20 distinct timestamps, expected 50"):
+        reader.read_scene(path)
+    xml = next((tmp_path / "maps").glob("*.xml"))
+    xml.write_text("<ArgoverseVectorMap><node id=")
+    from fsn_plugin.data.maps import city_index
+
+    city_index.cache_clear()
+    with pytest.raises(DataError, match="unreadable map"):
+        Argoverse1Reader(tmp_path / "maps", with_future=False).read_scene(path)
+    city_index.cache_clear()
+
+
+def write_osm_xy(path: Path) -> None:
+    """Two lanelets in metres: 10 -> 11 (11 continues 10), along x, 3.5 m wide."""
+    nodes = {1: (0, 0), 2: (50, 0), 3: (100, 0), 4: (0, 3.5), 5: (50, 3.5), 6: (100, 3.5)}
+    lines = ['<?xml version="1.0"?>', '<osm version="0.6">']
+    lines += [f'<node id="{i}" x="{x}" y="{y}" />' for i, (x, y) in nodes.items()]
+    for way, refs in {20: (4, 5), 21: (1, 2), 22: (5, 6), 23: (2, 3)}.items():
+        lines += [f'<way id="{way}">'] + [f'<nd ref="{r}" />' for r in refs] + ['<tag k="type" v="line_thin" /></way>']
+    for rel, (left, right) in {10: (20, 21), 11: (22, 23)}.items():
+        lines += [f'<relation id="{rel}"><member type="way" ref="{left}" role="left" />',
+                  f'<member type="way" ref="{right}" role="right" /><tag k="type" v="lanelet" /></relation>']
+    path.write_text("\n".join(lines + ["</osm>"]) + "\n")
+
+
+def case_rows(case, frames, tracks, extra=True):
+    rows = []
+    for track, (y, predict, interesting) in tracks.items():
+        for f in frames:
+            row = [case, track, f, f * 100, "car", 2.0 * f, y, 20.0, 0.0, 0.0, 4.5, 1.9]
+            rows.append(row + ([predict, interesting] if extra else []))
+    return rows
+
+
+@pytest.fixture
+def interaction(tmp_path):
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    write_osm_xy(maps / "DR_TEST_Loc.osm_xy")
+    return tmp_path, InteractionReader(maps)
+
+
+def write_csv(path: Path, header: list[str], rows: list[list]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join([",".join(header)] + [",".join(map(str, r)) for r in rows]) + "\n")
+    return path
+
+
+CASE_HEADER = ["case_id", "track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad",
+               "length", "width", "track_to_predict", "interesting_agent"]
+
+
+def test_interaction_case_file_with_duplicates_and_flags(interaction):
+    root, reader = interaction
+    rows = case_rows(1, range(1, 41), {1: (1.75, 1, 1), 2: (1.75 + 3.5, 1, 0), 3: (40.0, 0, 0)})
+    rows += case_rows(2, range(5, 45), {7: (1.75, 1, 0)})
+    path = write_csv(root / "val" / "DR_TEST_Loc_val.csv", CASE_HEADER, rows + rows)  # every row twice
+    result = reader.read(path)
+    assert result.notes == {"duplicate rows removed": len(rows)} and not result.skipped
+    first, second = result.scenes
+    assert first.scene_id == "DR_TEST_Loc_1" and first.city == "DR_TEST_Loc" and first.num_steps == 40
+    assert first.scored.tolist() == [True, True, False] and first.focal.tolist() == [True, False, False]
+    assert second.focal.tolist() == [True]  # no interesting agent: the first agent to predict
+    assert np.allclose(first.size[0], [4.5, 1.9]) and np.allclose(first.heading[0], 0.0)
+    assert sorted(map(int, first.lanes.lane_ids)) == [10, 11]
+    edges = {(int(first.lanes.lane_ids[a]), int(first.lanes.lane_ids[b])) for a, b in first.lanes.successors}
+    assert edges == {(10, 11)}
+    test = write_csv(root / "test" / "DR_TEST_Loc_test.csv", CASE_HEADER[:12], [r[:12] for r in rows[:10]])
+    (scene,) = reader.read(test).scenes
+    assert scene.num_steps == 10 and not scene.has_future and scene.scored.all()
+
+
+def test_interaction_track_file_windows(interaction):
+    root, reader = interaction
+    header = CASE_HEADER[1:12]
+    long = [r[1:12] for r in case_rows(0, range(1, 101), {1: (1.75, 0, 0)}, extra=False)]
+    short = [r[1:12] for r in case_rows(0, range(30, 61), {2: (5.25, 0, 0)}, extra=False)]
+    path = write_csv(root / "recorded_trackfiles" / "DR_TEST_Loc" / "vehicle_tracks_000.csv", header, long + short)
+    result = reader.read(path)
+    starts = [int(s.scene_id.rsplit("_", 1)[1]) for s in result.scenes]
+    assert starts == list(range(1, 62, 10))  # windows of 40 frames every 10 frames over frames 1..100
+    assert all(s.scored.sum() == 1 and s.scored[s.track_ids.tolist().index("1")] for s in result.scenes)
+    assert result.skipped == []
+
+
+@pytest.mark.parametrize("edit, reason", [
+    (lambda rows: rows[:3] + [rows[3][:5] + ["oops"] + rows[3][6:]] + rows[4:], "non-numeric value"),
+    (lambda rows: rows + [rows[0][:6] + [9.0] + rows[0][7:]], "duplicate row"),
+    (lambda rows: [r for r in rows if r[2] <= 25], "too few steps"),
+    (lambda rows: [r[:12] + [0, 0] for r in rows], "no agent to predict"),
+])
+def test_interaction_bad_cases(interaction, edit, reason):
+    root, reader = interaction
+    rows = case_rows(1, range(1, 41), {1: (1.75, 1, 1)})
+    path = write_csv(root / "train" / "DR_TEST_Loc_train.csv", CASE_HEADER, edit(rows))
+    with pytest.raises(DataError) as caught:
+        reader.read(path)
+    assert caught.value.reason == reason and str(path) in str(caught.value)
+    lenient = reader.read(path, lenient=True)
+    assert [e.reason for e in lenient.skipped] == [reason] and lenient.scenes == []
+
+
+def test_interaction_missing_column_and_unknown_map(interaction):
+    root, reader = interaction
+    rows = case_rows(1, range(1, 41), {1: (1.75, 1, 1)})
+    path = write_csv(root / "train" / "DR_TEST_Loc_train.csv", [h for h in CASE_HEADER if h != "y"],
+                     [r[:6] + r[7:] for r in rows])
+    with pytest.raises(DataError, match="missing column: y"):
+        reader.read(path)
+    other = write_csv(root / "train" / "DR_NOWHERE_train.csv", CASE_HEADER, rows)
+    with pytest.raises(DataError, match="unknown map: no DR_NOWHERE.osm_xy or DR_NOWHERE.osm"):
+        reader.read(other)
+
+
+@pytest.fixture
+def av2_scenario(real_data, tmp_path):
+    source = next((real_data / "argoverse2" / "train").iterdir())
+    target = tmp_path / "train" / source.name
+    shutil.copytree(source, target)
+    return target
+
+
+@pytest.mark.parametrize("damage, reason", [
+    (lambda t, pa: t.drop(["heading"]), "missing column"),
+    (lambda t, pa: pa.concat_tables([t, t.slice(0, 1)]), "duplicate row"),
+    (lambda t, pa: t.set_column(t.schema.get_field_index("focal_track_id"), "focal_track_id",
+                                pa.array(["nobody"] * len(t))), "no focal agent"),
+    (lambda t, pa: t.filter(pa.compute.less(t.column("timestep"), 90)), "too few steps"),
+])
+def test_argoverse2_bad_input(av2_scenario, damage, reason):
+    pa = pytest.importorskip("pyarrow")
+    import pyarrow.compute  # noqa: F401
+    import pyarrow.parquet as pq
+
+    path = next(av2_scenario.glob("scenario_*.parquet"))
+    pq.write_table(damage(pq.read_table(path), pa), path)
+    from fsn_plugin.data.argoverse2 import Argoverse2Reader
+
+    with pytest.raises(DataError) as caught:
+        Argoverse2Reader().read_scene(path)
+    assert caught.value.reason == reason and str(path) in str(caught.value)
+
+
+def test_argoverse2_missing_map(av2_scenario):
+    from fsn_plugin.data.argoverse2 import Argoverse2Reader
+
+    next(av2_scenario.glob("log_map_archive_*.json")).unlink()
+    with pytest.raises(DataError, match="unknown map"):
+        Argoverse2Reader().read_scene(next(av2_scenario.glob("scenario_*.parquet")))
+
+
+def test_prepare_is_strict_lenient_crash_safe_and_resumable(synthetic_data, tmp_path):
+    folder = tmp_path / "split"
+    folder.mkdir()
+    for k in range(6):
+        shutil.copy(synthetic_data / "train" / "data" / f"{k}.csv", folder / f"{k}.csv")
+    rewrite(folder / "3.csv", lambda ls: [l.replace(",AGENT,", ",OTHERS,") for l in ls])
+    rewrite(folder / "4.csv", lambda ls: ls[:5] + [ls[5].replace(ls[5].split(",")[4], "abc")] + ls[6:])
+    reader = make_reader("argoverse1", map_dir=synthetic_data / "map_files")
+    cache = tmp_path / "cache"
+    quiet = {"progress": False, "log": lambda m: None, "pack_files": 2}
+    with pytest.raises(DataError, match="3.csv: no focal agent"):
+        prepare(reader, reader.files(folder), cache, **quiet)
+    written = sorted(p.name for p in cache.iterdir())
+    assert len(written) == 1 and written[0].startswith("00000-")  # files 0, 1 whole; the failed pack absent
+    assert json.loads((cache / written[0] / "counts.json").read_text())["scenes"] == 2
+    logged = []
+    summary = prepare(reader, reader.files(folder), cache, lenient=True, **(quiet | {"log": logged.append}))
+    assert summary.cached == 1 and summary.read == 6 and summary.kept == 4
+    assert dict(summary.skipped) == {"no focal agent": 1, "non-numeric value": 1}
+    assert "6 records read, 4 kept, 2 skipped (no focal agent: 1, non-numeric value: 1)" in logged[0]
+    assert not list(cache.glob(".tmp-*"))
+    dataset = SceneCache(cache)
+    assert len(dataset) == 4
+    direct = reader.read_scene(folder / "5.csv")
+    cached = dataset[3]
+    assert isinstance(cached, Scene) and cached.scene_id == "5" and cached.city == "SYN"
+    for key, value in direct.to_arrays().items():
+        got = cached.to_arrays()[key]
+        assert got.shape == value.shape and np.array_equal(got, value, equal_nan=value.dtype.kind == "f"), key
+    index = json.loads((cache / "index.json").read_text())
+    assert [p["scenes"] for p in index["packs"]] == [2, 1, 1] and index["summary"]["kept"] == 4
+
+
+def test_scene_cache_without_index(tmp_path):
+    with pytest.raises(DataError, match="no cache index"):
+        SceneCache(tmp_path)
