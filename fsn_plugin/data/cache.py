@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import mmap
 import multiprocessing
 import os
 import shutil
@@ -33,7 +34,7 @@ from fsn_plugin.data.scene import DataError, Scene
 from fsn_plugin.io import atomic_write_json
 
 INDEX = "index.json"
-PACK_FILES = 256
+PACK_FILES = 512
 _MAX_DIMS = 4
 
 
@@ -159,15 +160,17 @@ class _Pack:
         self.columns = {}
         for path in folder.glob("*.meta.npy"):
             key = path.name[: -len(".meta.npy")]
-            data = np.load(folder / f"{key}.npy", mmap_mode="r").view(np.ndarray)  # plain views: fast slices
-            self.columns[key] = (data, np.load(path).tolist())
+            mapped = np.load(folder / f"{key}.npy", mmap_mode="r")
+            if getattr(mapped, "_mmap", None) is not None:
+                mapped._mmap.madvise(mmap.MADV_WILLNEED)  # read ahead: fewer page faults on first touch
+            self.columns[key] = (mapped.view(np.ndarray), np.load(path).tolist())  # plain views slice fast
 
     def scene(self, i: int) -> Scene:
         arrays = {}
         for key, (data, meta) in self.columns.items():
             start, stop, ndim, *shape = meta[i]
             if ndim >= 0:
-                arrays[key] = data[start:stop].reshape(shape[:ndim])
+                arrays[key] = data[start:stop].reshape(shape[:ndim]) if ndim else data[start]
         return Scene.from_arrays(arrays)
 
 

@@ -158,30 +158,26 @@ class Scene:
         return self.num_steps > self.num_observed
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """Flat ``{name: array}`` for an ``.npz`` cache entry (see :meth:`from_arrays`)."""
-        arrays = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name == "lanes":
-                arrays.update({f"lanes.{g.name}": getattr(value, g.name) for g in fields(LaneMap)})
-            elif f.name == "extra":
-                arrays.update({f"extra.{key}": np.asarray(item) for key, item in value.items()})
-            elif value is not None:
-                arrays[f.name] = np.asarray(value)
+        """Flat ``{name: array}`` for the cache (see :meth:`from_arrays`); lane fields are ``lanes.<name>``."""
+        arrays = {f"lanes.{name}": getattr(self.lanes, name) for name in _LANE_FIELDS}
+        arrays.update({f"extra.{key}": np.asarray(item) for key, item in self.extra.items()})
+        for name in _SCENE_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                arrays[name] = np.asarray(value)
         return arrays
 
     @classmethod
-    def from_arrays(cls, arrays) -> Scene:
-        """Inverse of :meth:`to_arrays` (``arrays`` may be an open ``np.load`` result)."""
-        lanes = LaneMap(**{g.name: arrays[f"lanes.{g.name}"] for g in fields(LaneMap)})
-        values = {}
-        for f in fields(cls):
-            if f.name in ("lanes", "extra") or f.name not in arrays:
-                continue
-            value = arrays[f.name]
-            values[f.name] = value.item() if value.ndim == 0 and f.name not in ("timestamps",) else value
-        extra = {key[6:]: arrays[key] for key in arrays if key.startswith("extra.")}
-        for key in ("dataset", "source", "scene_id", "city"):
-            values[key] = str(values[key])
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> Scene:
+        """Inverse of :meth:`to_arrays`."""
+        lanes = LaneMap(**{name: arrays[f"lanes.{name}"] for name in _LANE_FIELDS})
+        values = {name: arrays[name] for name in _SCENE_FIELDS if name in arrays}
+        for name in ("dataset", "source", "scene_id", "city"):
+            values[name] = str(values[name])
         values["num_observed"], values["av_index"] = int(values["num_observed"]), int(values["av_index"])
+        extra = {key[6:]: value for key, value in arrays.items() if key.startswith("extra.")}
         return cls(lanes=lanes, extra=extra, **values)
+
+
+_LANE_FIELDS = tuple(f.name for f in fields(LaneMap))
+_SCENE_FIELDS = tuple(f.name for f in fields(Scene) if f.name not in ("lanes", "extra"))

@@ -1,0 +1,78 @@
+"""``fsn bench data``: Argoverse 1 preprocessing and cached loading on the shared sample, side by side.
+
+Preprocessing is the reader (CSV, city-map lane query) plus writing the cache; loading is reading every
+scene back from the cache. Peak memory of preprocessing is measured in fresh processes for 100 and
+1,000 sequences: it must stay flat (packs are written as they fill, nothing accumulates).
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from fsn_plugin.bench import AV1_TRAIN_SEQUENCES, shared_data_root
+
+_PEAK = """
+import json, resource, sys, time
+from pathlib import Path
+from fsn_plugin.data.cache import make_reader, prepare
+reader = make_reader("argoverse1", map_dir=sys.argv[1])
+files = reader.files(sys.argv[2])[: int(sys.argv[3])]
+began = time.perf_counter()
+prepare(reader, files, sys.argv[4], workers=int(sys.argv[5]), progress=False, log=lambda m: None)
+seconds = time.perf_counter() - began
+print(json.dumps({"seconds": seconds, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "children_peak_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
+"""
+
+
+def _prepare_in_process(maps: Path, folder: Path, count: int, out: Path, workers: int) -> dict:
+    done = subprocess.run([sys.executable, "-c", _PEAK, str(maps), str(folder), str(count), str(out), str(workers)],
+                          capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def bench_data(quick: bool = False) -> str:
+    from fsn_plugin.data.cache import SceneCache
+
+    root = shared_data_root() / "argoverse1"
+    maps, folder = root / "map_centerlines", root / "forecasting" / "train" / "data"
+    if not folder.is_dir():
+        return f"no Argoverse 1 sample at {root} (set FSN_SHARED_DATA)"
+    total = 200 if quick else 1000
+    lines = ["| step | sequences | seconds | sequences/s | per core | peak RSS (MB) |", "|---|---|---|---|---|---|"]
+    with tempfile.TemporaryDirectory() as tmp:
+        results = {}
+        for workers in (1, 2):
+            run = _prepare_in_process(maps, folder, total, Path(tmp) / f"w{workers}", workers)
+            results[workers] = run
+            rate = total / run["seconds"]
+            peak = max(run["peak_mb"], run["children_peak_mb"])
+            lines.append(f"| preprocess, {workers} worker(s) | {total} | {run['seconds']:.2f} | {rate:.0f} | "
+                         f"{rate / workers:.0f} | {peak:.0f} |")
+        cache = SceneCache(Path(tmp) / "w1")
+        loads = []
+        for label in ("first pass: opens the packs", "second pass"):
+            began = time.perf_counter()
+            for i in range(len(cache)):
+                cache[i]
+            loads.append(time.perf_counter() - began)
+            lines.append(f"| load from cache, {label} | {len(cache)} | {loads[-1]:.3f} | {len(cache) / loads[-1]:.0f} "
+                         f"| {len(cache) / loads[-1]:.0f} | |")
+        load = loads[0]
+        peaks = {}
+        for count in (100, total):
+            run = _prepare_in_process(maps, folder, count, Path(tmp) / f"peak{count}", 1)
+            peaks[count] = run["peak_mb"]
+    per_core = total / results[1]["seconds"]
+    two = total / results[2]["seconds"]
+    lines += ["",
+              f"cached loading vs preprocessing (1 core): first pass {(len(cache) / load) / per_core:.0f}x, "
+              f"second pass {(len(cache) / loads[1]) / per_core:.0f}x (goal >= 50x)",
+              f"Argoverse 1 train ({AV1_TRAIN_SEQUENCES:,} sequences) extrapolated with 2 workers: "
+              f"{AV1_TRAIN_SEQUENCES / two / 60:.1f} min (goal < 30 min)",
+              "peak RSS of preprocessing with 1 worker: " + ", ".join(f"{n} sequences {mb:.0f} MB" for n, mb in peaks.items())]
+    return "\n".join(lines)
