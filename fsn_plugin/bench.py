@@ -3,6 +3,7 @@
 ``frechet``: the exact fp64 Fréchet distance against frechetdist, similaritymeasures and traj-dist-rs
 (the ``bench`` extra) on the same seeded random walks; the soft Fréchet; the time to label Argoverse 1.
 ``data``: Argoverse 1 preprocessing and cached loading on the shared sample (see ``bench_data``).
+``overhead``: FSN's training-step, memory and inference cost over a backbone (see ``bench_overhead``).
 """
 from __future__ import annotations
 
@@ -134,6 +135,10 @@ def run(what: str, args) -> None:
         from fsn_plugin.bench_data import bench_data
 
         print(bench_data(quick=args.quick))
+    elif what == "overhead":
+        from fsn_plugin.bench_overhead import bench_overhead
+
+        print(bench_overhead(args.adapter, quick=args.quick, device=args.device))
     else:  # argparse restricts the choices
         raise ValueError(what)
 

@@ -35,6 +35,7 @@ DEFAULTS: dict[str, Any] = {
         "lenient": False,
         "workers": 2,
         "cache": None,  # default: <run>/cache
+        "in_memory": True,  # transform every sample once up front (else on the fly in the loader's workers)
     },
     "horizons": {
         "future": 30,
@@ -74,9 +75,11 @@ class ConfigError(ValueError):
     """A config that cannot be used; the message names the key or file."""
 
 
-def _expand(value: str) -> str:
+def _expand(dotted: str, value: str) -> str:
     def sub(match):
-        name, _, default = match.group(1).partition(":-")
+        name, has_default, default = match.group(1).partition(":-")
+        if name not in os.environ and not has_default:
+            raise ConfigError(f"config: '{dotted}' uses ${{{name}}}, which is not set")
         return os.environ.get(name, default)
     return re.sub(r"\$\{([^}]+)\}", sub, value)
 
@@ -140,7 +143,7 @@ def _validate(config: dict) -> None:
     for dotted in ("data.train", "data.val", "data.map_dir", "data.cache"):
         section, key = dotted.split(".")
         if isinstance(config[section][key], str):
-            config[section][key] = _expand(config[section][key])
+            config[section][key] = _expand(dotted, config[section][key])
     if not isinstance(config["name"], str) or not re.fullmatch(r"[A-Za-z0-9._-]+", config["name"]):
         raise ConfigError(f"config: 'name' must be letters, digits, '.', '_' or '-', got {config['name']!r}")
 

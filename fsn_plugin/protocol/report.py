@@ -32,13 +32,15 @@ def _cell(metrics: dict | None) -> str:
 
 def table1(results: dict, main: str) -> tuple[str, list[list]]:
     """Table 1: IT, IR and FSN at every table horizon, cells FDE/ADE/MR (Markdown, CSV rows)."""
-    methods = [("IT", "IT"), ("IR", "IR"), ("FSN", f"FSN/{main}")]
+    methods = [("IT", "IT"), ("IR", "IR"), ("FSN", f"FSN/{main}"), ("CV (reference)", "CV")]
     horizons = sorted(results["table1"]["IR"])
     lines = ["| Method | " + " | ".join(f"{h} steps" for h in horizons) + " |",
              "|---" * (len(horizons) + 1) + "|"]
     rows = [["method", "horizon", "count", "minFDE", "minADE", "MR"]]
     for label, key in methods:
-        cells = results["table1"][key]
+        cells = results["table1"].get(key)
+        if cells is None or not any(c["count"] for c in cells.values()):
+            continue
         lines.append(f"| {label} | " + " | ".join(_cell(cells[h]) for h in horizons) + " |")
         rows.extend([label, h, cells[h]["count"], cells[h]["minFDE"], cells[h]["minADE"], cells[h]["MR"]]
                     for h in horizons)

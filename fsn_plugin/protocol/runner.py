@@ -23,6 +23,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
+from fsn_plugin.baselines import constant_velocity
 from fsn_plugin.config import ConfigError
 from fsn_plugin.data.cache import SceneCache, make_reader, prepare
 from fsn_plugin.horizons import round_up
@@ -40,17 +41,22 @@ Labels = list[torch.Tensor]  # one [n_i] long tensor per sample: label horizon p
 
 
 class SampleSet(Dataset):
-    """The backbone samples of one split, transformed once and kept in memory: ``set[i] = (i, sample)``."""
+    """The backbone samples of one split: ``set[i] = (i, sample)``.
 
-    def __init__(self, scenes: SceneCache, transform: Callable, progress: bool) -> None:
+    ``in_memory`` transforms every scene once up front (small splits); otherwise each sample is
+    transformed from the scene cache when it is asked for (in the DataLoader's workers).
+    """
+
+    def __init__(self, scenes: SceneCache, transform: Callable, in_memory: bool, progress: bool) -> None:
+        self.scenes, self.transform = scenes, transform
         self.samples = [transform(scenes[i]) for i in tqdm(range(len(scenes)), desc=f"transform {scenes.cache_dir.name}",
-                                                           disable=not progress, leave=False)]
+                                                           disable=not progress, leave=False)] if in_memory else None
 
     def __len__(self) -> int:
-        return len(self.samples)
+        return len(self.scenes)
 
     def __getitem__(self, index: int):
-        return index, self.samples[index]
+        return index, self.samples[index] if self.samples is not None else self.transform(self.scenes[index])
 
 
 def variant_name(score: str, kl: bool) -> str:
@@ -77,6 +83,7 @@ class Protocol:
         self._check_data_paths()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.manifest = Manifest(self.run_dir, config)
+        self._latents: dict[int, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ helpers
 
@@ -151,8 +158,8 @@ class Protocol:
 
         self._stage("data", work)
         transform = lambda scene: self.manager.hook.fsn_transform(scene=scene, options=self.options)  # noqa: E731
-        self.train = SampleSet(SceneCache(cache / "train"), transform, not self.quiet)
-        self.val = SampleSet(SceneCache(cache / "val"), transform, not self.quiet)
+        self.train = SampleSet(SceneCache(cache / "train"), transform, data["in_memory"], not self.quiet)
+        self.val = SampleSet(SceneCache(cache / "val"), transform, data["in_memory"], not self.quiet)
 
     def stage_backbone(self, name: str, horizon: int) -> Adapted:
         """The backbone trained at ``horizon`` with its own loss: the IR model or one IT model."""
@@ -171,37 +178,38 @@ class Protocol:
                   train["epochs"], train["lr"], train["grad_clip"])
         return adapted
 
-    @torch.no_grad()
-    def _own_predictions(self, adapted: Adapted, samples: SampleSet) -> list:
-        """``[(sample indices, Prediction, Target)]`` of a backbone over ``samples``, in order."""
-        out = []
+    def _batches(self, samples: SampleSet):
+        """Evaluation batches of ``samples`` in order, on the device: ``(batch, sample indices)``."""
         for batch, _, index in self._loader(samples, self.cfg["eval"]["batch_size"]):
-            batch = move_batch(batch, self.device)
-            out.append((index, adapted.own_prediction(batch), adapted.targets(batch)))
-        return out
+            yield move_batch(batch, self.device), index
+
+    def _label_sources(self, it: dict[int, Adapted], ir: Adapted) -> dict[int, Adapted]:
+        """The backbone whose prediction, cut to f, is scored at each label horizon f."""
+        if self.cfg["labels"]["source"] == "ir":
+            return {f: ir for f in self.cfg["horizons"]["labels"]}
+        return {f: it[int(round_up(torch.tensor([f]), sorted(it))[0])] for f in self.cfg["horizons"]["labels"]}
 
     def stage_labels(self, it: dict[int, Adapted], ir: Adapted) -> dict[str, dict[str, Labels]]:
         """``labels[score][split]``: every agent's best horizon (Eq. 8) for each score of the ablation.
 
         With ``labels.source: it`` the prediction at horizon f comes from the IT model of the smallest IT
         horizon >= f (cut to f); with ``ir`` from the IR model cut to f (one Fréchet DP for all f).
+        Predictions are scored batch by batch and never kept.
         """
         path = self.run_dir / "labels.pt"
         horizons, cfg = self.cfg["horizons"]["labels"], self.cfg["labels"]
         scores = sorted(set(self.cfg["ablation"]["scores"]) | {cfg["score"]})
+        sources = self._label_sources(it, ir)
 
+        @torch.no_grad()
         def work():
             saved, histogram = {}, {}
             for split, samples in (("train", self.train), ("val", self.val)):
-                if cfg["source"] == "it":
-                    model_of = {f: int(round_up(torch.tensor([f]), sorted(it))[0]) for f in horizons}
-                    runs = {h: self._own_predictions(it[h], samples) for h in sorted(set(model_of.values()))}
-                else:
-                    runs = {self.F: self._own_predictions(ir, samples)}
-                    model_of = {f: self.F for f in horizons}
                 per_score = {score: [None] * len(samples) for score in scores}
-                for b, (index, _, target) in enumerate(runs[self.F if self.F in runs else max(runs)]):
-                    pred = {f: runs[model_of[f]][b][1] for f in horizons}
+                for batch, index in self._batches(samples):
+                    target = ir.targets(batch)
+                    runs = {id(a): a.own_prediction(batch) for a in sources.values()}
+                    pred = {f: runs[id(a)] for f, a in sources.items()}
                     traj = pred[horizons[0]].traj if cfg["source"] == "ir" else {f: p.traj for f, p in pred.items()}
                     sizes = torch.bincount(target.scene.cpu(), minlength=len(index)).tolist()
                     for score in scores:
@@ -234,16 +242,25 @@ class Protocol:
     def stage_apm(self, name: str, adapted: Adapted, apm: APMHead, labels: Labels) -> None:
         """Train ``apm`` on the frozen latents of ``adapted``'s encoder over the train split (Eqs. 11-14)."""
         cfg = self.cfg["apm"]
-        with torch.no_grad():
-            latents = torch.cat([adapted.tap.encode(move_batch(batch, self.device))[0]
-                                 for batch, _, _ in self._loader(self.train, self.cfg["eval"]["batch_size"])])
-        dataset = torch.utils.data.TensorDataset(latents, torch.cat(labels).to(self.device))
+        dataset = None
 
         def batches(epoch):
+            nonlocal dataset
+            if dataset is None:  # encoded only when this stage trains, once per encoder
+                dataset = torch.utils.data.TensorDataset(self._train_latents(adapted), torch.cat(labels).to(self.device))
             generator = torch.Generator().manual_seed(stage_seed(self.seed, name, epoch))
             return DataLoader(dataset, batch_size=cfg["batch_size"], shuffle=True, generator=generator)
 
         self._fit(name, [apm], lambda b: apm.loss(apm(b[0]), b[1]), batches, cfg["epochs"], cfg["lr"], None)
+
+    @torch.no_grad()
+    def _train_latents(self, adapted: Adapted) -> torch.Tensor:
+        """[N_train, D] latents of every train agent under ``adapted``'s (frozen, eval-mode) encoder."""
+        key = id(adapted.model)
+        if key not in self._latents:
+            adapted.model.eval()
+            self._latents[key] = torch.cat([adapted.tap.encode(batch)[0] for batch, _ in self._batches(self.train)])
+        return self._latents[key]
 
     def stage_fsn(self, name: str, ir: Adapted, pretrained_apm: APMHead, labels: Labels,
                   lambda_kl: float) -> FlexiSteps:
@@ -273,22 +290,22 @@ class Protocol:
         """Val metrics of every method; see :mod:`fsn_plugin.protocol.report` for the layout."""
         table, threshold = self.cfg["horizons"]["table"], self.cfg["eval"]["miss_threshold_m"]
         it_of = {h: int(round_up(torch.tensor([h]), sorted(it))[0]) for h in table}
-        rows = {"IR": {h: DisplacementMetrics([h], threshold) for h in table}}
-        rows["IT"] = {h: DisplacementMetrics([h], threshold) for h in table}
+        rows = {method: {h: DisplacementMetrics([h], threshold) for h in table} for method in ("IR", "IT", "CV")}
         for name in variants:
             rows[f"FSN/{name}"] = {h: DisplacementMetrics([h], threshold) for h in table}
         adaptive = {key: AdaptiveMetrics(threshold) for name, v in variants.items() for key in v["apms"]}
         apm_hits = {key: [0, 0] for key in adaptive}
         chosen = {key: [] for key in adaptive}
         figures = []
-        ir_runs = self._own_predictions(ir, self.val)
-        it_runs = {f: self._own_predictions(it[f], self.val) for f in sorted(set(it_of.values()))}
-        for b, (batch, _, index) in enumerate(self._loader(self.val, self.cfg["eval"]["batch_size"])):
-            batch = move_batch(batch, self.device)
-            target = ir_runs[b][2]
+        for batch, index in self._batches(self.val):
+            target = ir.targets(batch)
+            own = {f: it[f].own_prediction(batch) for f in sorted(set(it_of.values()) | {self.F})}  # it[F] is IR
+            cv = constant_velocity(target.history, target.history_valid, self.F) if target.history is not None else None
             for h in table:
-                for method, pred in (("IR", ir_runs[b][1]), ("IT", it_runs[it_of[h]][b][1])):
+                for method, pred in (("IR", own[self.F]), ("IT", own[it_of[h]])):
                     rows[method][h].update(pred.traj, target.future, target.valid, pred.probs, target.eval_mask)
+                if cv is not None:
+                    rows["CV"][h].update(cv, target.future, target.valid, None, target.eval_mask)
             for name, variant in variants.items():
                 fsn = variant["fsn"]
                 latent, call = fsn.adapted.tap.encode(batch)
@@ -335,7 +352,8 @@ class Protocol:
 
         self.stage_data()
         ir = self.stage_backbone("ir", self.F)
-        it = {f: ir if f == self.F else self.stage_backbone(f"it{f}", f) for f in self.cfg["horizons"]["it"]}
+        it = {f: ir if f == self.F else self.stage_backbone(f"it{f}", f)
+              for f in sorted(set(self.cfg["horizons"]["it"]) | {self.F})}  # IT at F is the IR training
         labels = self.stage_labels(it, ir)
         main_score = self.cfg["labels"]["score"]
         scores = sorted(set(self.cfg["ablation"]["scores"]) | {main_score})
