@@ -63,7 +63,7 @@ def bench_frechet(quick: bool = False) -> str:
         a, b = _walks(rng, rows, steps), _walks(rng, cols, steps)
         x = torch.from_numpy(np.repeat(a, cols, axis=0))  # pair (i, j) at row i * cols + j
         y = torch.from_numpy(np.tile(b, (rows, 1, 1)))
-        pairs, cells = rows * cols, rows * cols * steps * steps
+        pairs = rows * cols
         ours = frechet_distance(x, y).numpy()
         results = {"fsn-plugin (numba)": (_best_of(lambda: frechet_distance(x, y)), pairs, 0.0)}
         torch_time = _best_of(lambda: frechet_distance(x, y, backend="torch"), repeats=1)

@@ -86,11 +86,6 @@ class LatentTap:
             self.mode = None
         return self.captured()
 
-    def own_output(self, batch: Any) -> tuple[Any, Tensor, DecoderCall]:
-        """The backbone's own decoder output on ``batch``, and the latent and call it came from."""
-        latent, call = self.encode(batch)
-        return self.decoder(*call.args, **call.kwargs), latent, call
-
     def remove(self) -> None:
         """Detach the hooks."""
         for handle in self._handles:

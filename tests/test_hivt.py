@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch_geometric.data import Batch
 
-from fsn_hivt.model import HiVT
+from fsn_hivt.model import HiVT, load_hivt_checkpoint
 from fsn_hivt.plugin import OPTIONS, agent_frame_future
 from fsn_hivt.transform import hivt_transform
 from fsn_plugin.data.argoverse1 import Argoverse1Reader
@@ -94,6 +94,26 @@ def test_retrofit_hivt_warm_start_matches_the_backbone(hivt_batch):
     assert torch.isfinite(terms["total"]) and terms["kl"].item() == pytest.approx(0.0, abs=1e-7)
 
 
+def test_checkpoints_load_strictly(tmp_path):
+    torch.manual_seed(0)
+    model = HiVT(embed_dim=32, num_heads=4)
+    lightning_like = {"state_dict": model.state_dict(), "hyper_parameters": {"embed_dim": 32, "num_heads": 4,
+                                                                             "lr": 5e-4, "T_max": 64}}
+    torch.save(lightning_like, tmp_path / "epoch=63.ckpt")
+    torch.save(model.state_dict(), tmp_path / "bare.pt")
+    for name in ("epoch=63.ckpt", "bare.pt"):
+        loaded = load_hivt_checkpoint(tmp_path / name, num_heads=4)
+        assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values()))
+    from fsn_plugin.io import CheckpointError
+
+    torch.save({"state_dict": {"decoder.loc.0.weight": torch.zeros(32, 32)}}, tmp_path / "partial.ckpt")
+    with pytest.raises(CheckpointError, match="partial.ckpt: not a HiVT state_dict"):
+        load_hivt_checkpoint(tmp_path / "partial.ckpt")
+    (tmp_path / "broken.ckpt").write_bytes(b"\x00garbage")
+    with pytest.raises(CheckpointError, match="broken.ckpt: corrupt or unreadable"):
+        load_hivt_checkpoint(tmp_path / "broken.ckpt")
+
+
 @pytest.fixture(scope="module")
 def official():
     repo = os.environ.get("FSN_HIVT_REPO")
@@ -112,7 +132,7 @@ def test_official_checkout_imports_in_isolation(official):
     assert official.HiVT.__module__.startswith("fsn_hivt_official.")
 
 
-def test_official_and_ours_give_the_same_outputs(official, hivt_batch):
+def test_official_and_ours_give_the_same_outputs(official, hivt_batch, tmp_path):
     from fsn_hivt.official import official_hparams
 
     torch.manual_seed(0)
@@ -124,6 +144,8 @@ def test_official_and_ours_give_the_same_outputs(official, hivt_batch):
         b = theirs(hivt_batch.clone())
     assert torch.allclose(a[0], b[0], atol=1e-5) and torch.allclose(a[1], b[1], atol=1e-5)
     check_adapter("hivt", theirs, hivt_batch)
+    torch.save({"state_dict": theirs.state_dict(), "hyper_parameters": dict(theirs.hparams)}, tmp_path / "hivt.ckpt")
+    assert torch.equal(load_hivt_checkpoint(tmp_path / "hivt.ckpt").eval()(hivt_batch)[0], b[0])
     fsn = retrofit(theirs, "hivt", horizons=(10, 30)).eval()
     fsn.fsn.warm_start_bank()
     out = fsn(hivt_batch, horizon=30)

@@ -406,3 +406,28 @@ class HiVT(nn.Module):
         local_embed = self.local_encoder(data, frames)
         global_embed = self.global_interactor(data, local_embed, frames if self.rotate else None)
         return self.decoder(local_embed=local_embed, global_embed=global_embed)
+
+
+def load_hivt_checkpoint(path, map_location="cpu", **overrides) -> HiVT:
+    """A :class:`HiVT` with the weights of a checkpoint of the authors' code or of this one.
+
+    Reads ``torch.load(path, weights_only=True)``: a Lightning checkpoint (``state_dict`` and
+    ``hyper_parameters``, e.g. ``HiVT-64/checkpoints/epoch=63-step=411903.ckpt``) or a bare state_dict;
+    the architecture comes from the checkpoint's hyper-parameters, then ``overrides``, and the weights
+    load with ``strict=True``.
+    """
+    from fsn_plugin.io import CheckpointError, load_checkpoint
+
+    saved = load_checkpoint(path, map_location)
+    state = saved.get("state_dict", saved) if isinstance(saved, dict) else None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: holds no state_dict")
+    hparams = dict(saved.get("hyper_parameters", {})) if "state_dict" in saved else {}
+    if "embed_dim" not in hparams and "decoder.loc.0.weight" in state:
+        hparams["embed_dim"] = state["decoder.loc.0.weight"].shape[0]
+    model = HiVT(**{**hparams, **overrides})
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as error:
+        raise CheckpointError(f"{path}: not a HiVT state_dict ({str(error).splitlines()[0]})") from None
+    return model

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from fsn_plugin.data.maps import city_index, find_city_map
-from fsn_plugin.data.scene import DataError, ReadResult, Scene
+from fsn_plugin.data._files import OneScenePerFile, read_csv_rows, require_dir, tracks_on_grid
+from fsn_plugin.data.scene import DataError, Scene
 
 COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
 OBJECT_TYPES = ("AGENT", "AV", "OTHERS")
@@ -34,7 +35,7 @@ def _numbers(path: Path, name: str, values: list[str]) -> np.ndarray:
     return column
 
 
-class Argoverse1Reader:
+class Argoverse1Reader(OneScenePerFile):
     """Read Argoverse 1 sequence CSVs into :class:`~fsn_plugin.data.scene.Scene` s.
 
     Args:
@@ -54,36 +55,15 @@ class Argoverse1Reader:
 
     def files(self, folder: str | Path) -> list[Path]:
         """The sequence files of a split folder, sorted by numeric id where ids are numbers."""
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise DataError(folder, "missing data directory", "not a directory")
-        return sorted(folder.glob("*.csv"), key=lambda p: (0, int(p.stem), "") if p.stem.isdigit() else (1, 0, p.stem))
-
-    def read(self, path: str | Path, lenient: bool = False) -> ReadResult:
-        """The file's scene (a file is one record); a bad file raises, or is skipped when ``lenient``."""
-        try:
-            return ReadResult([self.read_scene(path)])
-        except DataError as error:
-            if not lenient:
-                raise
-            return ReadResult([], [error])
+        return sorted(require_dir(folder).glob("*.csv"),
+                      key=lambda p: (0, int(p.stem), "") if p.stem.isdigit() else (1, 0, p.stem))
 
     def read_scene(self, path: str | Path) -> Scene:
         path = Path(path)
-        try:
-            lines = path.read_text().splitlines()
-        except (OSError, UnicodeDecodeError) as error:
-            raise DataError(path, "unreadable file", str(error)) from None
-        if not lines:
-            raise DataError(path, "empty file", "no header")
-        header = lines[0].strip().split(",")
+        header, rows = read_csv_rows(path)
         missing = [c for c in COLUMNS if c not in header]
         if missing:
-            raise DataError(path, "missing column", f"{', '.join(missing)} (header: {lines[0].strip()!r})")
-        rows = [line.split(",") for line in lines[1:] if line.strip()]
-        bad = next((i for i, r in enumerate(rows) if len(r) != len(header)), None)
-        if bad is not None:
-            raise DataError(path, "bad row", f"line {bad + 2}: {len(rows[bad])} fields, header has {len(header)}")
+            raise DataError(path, "missing column", f"{', '.join(missing)} (header: {','.join(header)!r})")
         if not rows:
             raise DataError(path, "too few steps", "no rows")
         columns = dict(zip(header, zip(*rows)))
@@ -129,10 +109,8 @@ class Argoverse1Reader:
                             f"{len(agents)} AGENT tracks")
         av = np.flatnonzero(track_type == "AV")
 
-        positions = np.full((num_tracks, expected, 2), np.nan)
-        positions[track, step] = xy
-        valid = np.zeros((num_tracks, expected), dtype=bool)
-        valid[track, step] = True
+        grid = tracks_on_grid(track, step, (num_tracks, expected), xy)
+        positions, valid = grid["positions"], grid["valid"]
         now = positions[valid[:, self.num_observed - 1], self.num_observed - 1]
         index = city_index(str(find_city_map(self.map_dir, city, path)))
         lanes = index.lanes.subset(index.near(now, self.radius_m))

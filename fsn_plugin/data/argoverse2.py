@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from fsn_plugin.data.maps import LaneIndex
-from fsn_plugin.data.scene import DataError, LaneMap, ReadResult, Scene
+from fsn_plugin.data._files import OneScenePerFile, require_dir, tracks_on_grid
+from fsn_plugin.data.scene import DataError, LaneMap, Scene
 
 COLUMNS = ("track_id", "object_type", "object_category", "timestep", "position_x", "position_y", "heading",
            "velocity_x", "velocity_y", "focal_track_id", "city", "start_timestamp")
@@ -44,7 +45,7 @@ def load_log_map(path: Path) -> LaneMap:
                                   right_neighbor=np.array(right, dtype=np.int64))
 
 
-class Argoverse2Reader:
+class Argoverse2Reader(OneScenePerFile):
     """Read Argoverse 2 scenarios into :class:`~fsn_plugin.data.scene.Scene` s.
 
     Args:
@@ -61,19 +62,7 @@ class Argoverse2Reader:
         self.radius_m, self.num_observed, self.num_future = radius_m, num_observed, num_future
 
     def files(self, folder: str | Path) -> list[Path]:
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise DataError(folder, "missing data directory", "not a directory")
-        return sorted(folder.glob("*/scenario_*.parquet"))
-
-    def read(self, path: str | Path, lenient: bool = False) -> ReadResult:
-        """The scenario of one parquet file (a file is one record)."""
-        try:
-            return ReadResult([self.read_scene(path)])
-        except DataError as error:
-            if not lenient:
-                raise
-            return ReadResult([], [error])
+        return sorted(require_dir(folder).glob("*/scenario_*.parquet"))
 
     def read_scene(self, path: str | Path) -> Scene:
         path = Path(path)
@@ -111,14 +100,9 @@ class Argoverse2Reader:
         if focal_id not in ids:
             raise DataError(path, "no focal agent", f"focal_track_id {focal_id} has no rows")
         n = len(ids)
-        positions = np.full((n, steps, 2), np.nan)
-        positions[track, step] = xy
-        valid = np.zeros((n, steps), dtype=bool)
-        valid[track, step] = True
-        heading = np.full((n, steps), np.nan)
-        heading[track, step] = data["heading"]
-        velocity = np.full((n, steps, 2), np.nan)
-        velocity[track, step] = np.stack([data["velocity_x"], data["velocity_y"]], 1)
+        grid = tracks_on_grid(track, step, (n, steps), xy, data["heading"],
+                              np.stack([data["velocity_x"], data["velocity_y"]], 1))
+        positions, valid = grid["positions"], grid["valid"]
         category = np.zeros(n, dtype=np.int64)
         category[track] = data["object_category"]
         kinds = np.empty(n, dtype=object)
@@ -134,5 +118,5 @@ class Argoverse2Reader:
         return Scene(dataset=self.dataset, source=str(path), scene_id=path.stem.removeprefix("scenario_"),
                      city=str(data["city"][0]), timestamps=stamps, num_observed=self.num_observed, track_ids=ids,
                      object_types=kinds.astype(str), positions=positions, valid=valid, focal=category == 3,
-                     scored=category >= 2, av_index=int(av[0]) if len(av) else -1, lanes=lanes, heading=heading,
-                     velocity=velocity)
+                     scored=category >= 2, av_index=int(av[0]) if len(av) else -1, lanes=lanes,
+                     heading=grid["heading"], velocity=grid["velocity"])

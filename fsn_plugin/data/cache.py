@@ -6,8 +6,9 @@ scenes concatenated (``<field>.npy``) and where each scene's part lies (``<field
 is written under a temporary name and renamed into place, so a crash leaves no half-written entry,
 and a rerun only does the chunks whose pack is missing. ``index.json`` lists the packs last.
 
-Loading maps the packs into memory (``np.load(mmap_mode="r")``): a scene is a handful of slices, so
-loading costs microseconds and memory stays bounded however large the split is.
+Loading maps the packs into memory (``np.load(mmap_mode="r")``): a scene is a handful of slices (copied,
+so its arrays are ordinary writable ones), so loading costs microseconds and memory stays bounded however
+large the split is.
 
 By default the first bad record stops ``prepare`` with an error naming the file and record; with
 ``lenient`` it is skipped and counted. The summary always gives records read, kept and skipped per
@@ -170,7 +171,7 @@ class _Pack:
         for key, (data, meta) in self.columns.items():
             start, stop, ndim, *shape = meta[i]
             if ndim >= 0:
-                arrays[key] = data[start:stop].reshape(shape[:ndim]) if ndim else data[start]
+                arrays[key] = data[start:stop].reshape(shape[:ndim]).copy() if ndim else data[start]
         return Scene.from_arrays(arrays)
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fsn_plugin.data._files import read_csv_rows, require_dir, tracks_on_grid
 from fsn_plugin.data.maps import LaneIndex
 from fsn_plugin.data.scene import DataError, LaneMap, ReadResult, Scene
 
@@ -122,21 +123,6 @@ def load_lanelet_map(path: str) -> LaneMap:
     return LaneMap.from_polylines(lane_ids, polylines, successors=np.array(successors, dtype=np.int64).reshape(-1, 2))
 
 
-def _columns(path: Path) -> tuple[list[str], list[list[str]]]:
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as error:
-        raise DataError(path, "unreadable file", str(error)) from None
-    if not lines:
-        raise DataError(path, "empty file", "no header")
-    header = [h.strip() for h in lines[0].split(",")]
-    rows = [line.split(",") for line in lines[1:] if line.strip()]
-    bad = next((i for i, r in enumerate(rows) if len(r) != len(header)), None)
-    if bad is not None:
-        raise DataError(path, "bad row", f"line {bad + 2}: {len(rows[bad])} fields, header has {len(header)}")
-    return header, rows
-
-
 def _floats(path: Path, name: str, values, lines, optional: bool = False) -> np.ndarray:
     out = np.empty(len(values))
     for k, value in enumerate(values):
@@ -173,10 +159,7 @@ class InteractionReader:
         self.window_stride, self.location = window_stride, location
 
     def files(self, folder: str | Path) -> list[Path]:
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise DataError(folder, "missing data directory", "not a directory")
-        return sorted(folder.rglob("*.csv"))
+        return sorted(require_dir(folder).rglob("*.csv"))
 
     def _location(self, path: Path, case_file: bool) -> str:
         if self.location:
@@ -197,7 +180,7 @@ class InteractionReader:
 
     def read(self, path: str | Path, lenient: bool = False) -> ReadResult:
         path = Path(path)
-        header, rows = _columns(path)
+        header, rows = read_csv_rows(path)
         case_file = "case_id" in header
         missing = [c for c in ("case_id",) * case_file + TRACK_COLUMNS if c not in header]
         if missing:
@@ -228,14 +211,9 @@ class InteractionReader:
         step = (table["frame_id"] - first_frame).astype(np.int64)
         ids, track = np.unique(table["track_id"], return_inverse=True)
         n = len(ids)
-        positions = np.full((n, steps, 2), np.nan)
-        positions[track, step] = np.stack([table["x"], table["y"]], 1)
-        valid = np.zeros((n, steps), dtype=bool)
-        valid[track, step] = True
-        heading = np.full((n, steps), np.nan)
-        heading[track, step] = table["psi_rad"]
-        velocity = np.full((n, steps, 2), np.nan)
-        velocity[track, step] = np.stack([table["vx"], table["vy"]], 1)
+        grid = tracks_on_grid(track, step, (n, steps), np.stack([table["x"], table["y"]], 1), table["psi_rad"],
+                              np.stack([table["vx"], table["vy"]], 1))
+        positions, valid = grid["positions"], grid["valid"]
         size = np.full((n, 2), np.nan)
         size[track] = np.stack([table["length"], table["width"]], 1)
         kinds = np.empty(n, dtype=object)
@@ -255,8 +233,8 @@ class InteractionReader:
         return Scene(dataset=self.dataset, source=str(path), scene_id=scene_id, city=city, timestamps=stamps,
                      num_observed=self.num_observed, track_ids=ids, object_types=kinds.astype(str),
                      positions=positions, valid=valid, focal=focal, scored=scored, av_index=-1,
-                     lanes=lanes.subset(index.near(now, self.radius_m)), heading=heading, velocity=velocity,
-                     size=size)
+                     lanes=lanes.subset(index.near(now, self.radius_m)), heading=grid["heading"],
+                     velocity=grid["velocity"], size=size)
 
     def _cases(self, path, header, rows, lanes, index, lenient) -> ReadResult:
         location = self._location(path, True)
