@@ -313,13 +313,13 @@ class Protocol:
                     out = fsn.decode(batch, latent, call, h)
                     pred = out.prediction
                     rows[f"FSN/{name}"][h].update(pred.traj, target.future, target.valid, pred.probs, target.eval_mask)
-                if len(figures) < self.cfg["output"]["scene_figures"] and name == self.main_variant:
-                    figures.append(self._figure_data(batch, fsn.decode(batch, latent, call, None), target))
                 for key, apm in variant["apms"].items():
                     horizon = apm.predict(latent)
                     out = fsn.decode(batch, latent, call, horizon)
                     pred = out.prediction
                     adaptive[key].update(pred.traj, target.future, target.valid, pred.probs, target.eval_mask, horizon)
+                    if name == self.main_variant and len(figures) < self.cfg["output"]["scene_figures"]:
+                        figures.append(self._figure_data(batch, out, target))
                     truth = torch.cat([labels[key.split(":")[1]]["val"][i] for i in index]).to(horizon.device)
                     known = truth > 0
                     apm_hits[key][0] += int((horizon[known] == truth[known]).sum())
@@ -368,8 +368,9 @@ class Protocol:
         self.main_variant = variant_name(main_score, True)
         variants: dict[str, dict] = {}
         for score, kl in plan:
-            # without KL (and without APM routing) the labels do not enter FSN training: one model serves all scores
-            shares = not kl and self.cfg["fsn"]["route"] != "apm"
+            # with every agent through every sub-decoder and no KL, labels do not enter FSN training: one model
+            # serves the KL-off row of every score
+            shares = not kl and self.cfg["fsn"]["route"] == "all"
             train_name = "fsn_nokl" if shares else f"fsn_{variant_name(score, kl)}"
             trained = next((v["fsn"] for v in variants.values() if v["train_name"] == train_name), None)
             if trained is None:

@@ -1,27 +1,29 @@
 # HiVT-64 on the shared Argoverse 1 sample (1,000 train / 200 val sequences, centerline maps), sized to
-# finish within 60 minutes on a 2-core CPU. Against the full-scale config: 8 backbone epochs instead of
-# 64, IT trained at 10 and 20 steps (IT at 5 is IT-10 cut to 5, IT at 15 is IT-20 cut, IT at 30 is the
-# IR model: results.json records which model serves each column), FSN fine-tuned 4 epochs from IR.
+# finish within 60 minutes on a 2-core CPU. Against the full-scale config (hivt_av1.yaml): a 30 m local
+# radius instead of 50 (a third fewer agent-agent and lane-agent edges per step), batches of 8 at lr 2e-3
+# for 10 epochs (more optimiser steps on a small set), IT trained at 10 and 20 steps only (IT at 5 is IT-10
+# cut to 5, IT at 15 is IT-20 cut, IT at 25 and 30 is the IR model; results.json records which model
+# serves each column), FSN fine-tuned 4 epochs from the IR model at lr 5e-4.
 name: hivt_av1_cpu
 seed: 0
 device: cpu
 adapter: hivt
-model: {embed_dim: 64}
+model: {embed_dim: 64, local_radius: 30.0}
 data:
   format: argoverse1
   train: ${FSN_SHARED_DATA:-../shared/data}/argoverse1/forecasting/train/data
   val: ${FSN_SHARED_DATA:-../shared/data}/argoverse1/forecasting/val/data
   map_dir: ${FSN_SHARED_DATA:-../shared/data}/argoverse1/map_centerlines
-  radius_m: 50.0
+  radius_m: 30.0
 horizons:
   future: 30
   table: [5, 10, 15, 20, 25, 30]
   it: [10, 20, 30]
   labels: [5, 10, 15, 20, 25, 30]
   bank: [5, 10, 15, 20, 25, 30]
-train: {epochs: 8, batch_size: 32, lr: 5.0e-4, weight_decay: 1.0e-4}
+train: {epochs: 10, batch_size: 8, lr: 2.0e-3, weight_decay: 1.0e-4}
 labels: {source: it, score: frechet, reduction: min}
 apm: {epochs: 30, lr: 1.0e-3}
-fsn: {epochs: 4, lambda_kl: 0.5, route: all}
+fsn: {epochs: 4, lambda_kl: 0.5, route: all, lr: 5.0e-4}
 ablation: {scores: [frechet, fde, ade], kl: [true, false]}
 eval: {batch_size: 32}
