@@ -299,6 +299,38 @@ def test_prepare_is_strict_lenient_crash_safe_and_resumable(synthetic_data, tmp_
     assert [p["scenes"] for p in index["packs"]] == [2, 1, 1] and index["summary"]["kept"] == 4
 
 
+def test_prepare_killed_midway_leaves_whole_packs_and_resumes(synthetic_data, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cache = tmp_path / "cache"
+    script = ("import sys, time\n"
+              "from fsn_plugin.data.cache import make_reader, prepare\n"
+              "reader = make_reader('argoverse1', map_dir=sys.argv[1])\n"
+              "slow = reader.read\n"
+              "reader.read = lambda path, lenient=False: (time.sleep(0.05), slow(path, lenient))[1]\n"
+              "prepare(reader, reader.files(sys.argv[2]), sys.argv[3], progress=False, pack_files=2)\n")
+    process = subprocess.Popen([sys.executable, "-c", script, str(synthetic_data / "map_files"),
+                                str(synthetic_data / "train" / "data"), str(cache)])
+    deadline = time.time() + 60
+    while time.time() < deadline and len([p for p in cache.glob("0*") if p.is_dir()]) < 5:
+        time.sleep(0.02)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    packs = sorted(p for p in cache.glob("0*") if p.is_dir())
+    assert 5 <= len(packs) < 60 and not (cache / "index.json").exists()
+    for pack in packs:  # every pack that exists is whole
+        assert json.loads((pack / "counts.json").read_text())["scenes"] == 2
+    reader = make_reader("argoverse1", map_dir=synthetic_data / "map_files")
+    summary = prepare(reader, reader.files(synthetic_data / "train" / "data"), cache, progress=False,
+                      log=lambda m: None, pack_files=2)
+    assert summary.cached == len(packs) and summary.kept == 120 and not list(cache.glob(".tmp-*"))
+    assert len(SceneCache(cache)) == 120
+
+
 def test_scene_cache_without_index(tmp_path):
     with pytest.raises(DataError, match="no cache index"):
         SceneCache(tmp_path)

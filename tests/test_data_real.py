@@ -45,7 +45,7 @@ def test_every_argoverse1_file_has_a_50_step_agent_and_the_tracks_of_its_csv(av1
 
 def test_argoverse1_lanes_lie_along_the_focal_tracks(av1, real_data):
     medians = []
-    for path in av1.files(real_data / "argoverse1" / "forecasting" / "train" / "data")[::4]:  # 250 of the 1,000
+    for path in av1.files(real_data / "argoverse1" / "forecasting" / "train" / "data"):
         scene = av1.read_scene(path)
         agent = np.flatnonzero(scene.focal)[0]
         medians.append(np.median(segment_distance(scene.positions[agent], scene.lanes)))

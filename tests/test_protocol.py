@@ -142,3 +142,24 @@ def test_a_corrupt_checkpoint_is_named_and_nothing_is_lost(finished, tmp_path, c
     err = capsys.readouterr().err.strip()
     assert "it10.pt: corrupt or unreadable checkpoint" in err and len(err.splitlines()) == 1
     assert sorted(p.relative_to(copy) for p in copy.rglob("*")) == files
+
+
+def test_samples_transformed_on_the_fly_equal_those_kept_in_memory(synthetic_data, tmp_path):
+    import torch
+
+    from fsn_plugin.data.cache import SceneCache, make_reader, prepare
+    from fsn_plugin.plugins import AdapterManager
+    from fsn_plugin.protocol.runner import SampleSet
+
+    reader = make_reader("argoverse1", map_dir=synthetic_data / "map_files")
+    prepare(reader, reader.files(synthetic_data / "val" / "data")[:6], tmp_path / "cache", progress=False,
+            log=lambda m: None)
+    manager = AdapterManager("example")
+    options = manager.hook.fsn_model_options()
+    transform = lambda scene: manager.hook.fsn_transform(scene=scene, options=options)  # noqa: E731
+    scenes = SceneCache(tmp_path / "cache")
+    kept, lazy = SampleSet(scenes, transform, True, False), SampleSet(scenes, transform, False, False)
+    assert len(kept) == len(lazy) == 6 and lazy.samples is None
+    for i in range(6):
+        a, b = kept[i][1], lazy[i][1]
+        assert all(torch.equal(a[key], b[key]) if torch.is_tensor(a[key]) else a[key] == b[key] for key in a.keys())
