@@ -78,3 +78,24 @@ def test_adapter_with_a_wrong_hook_signature_is_refused():
 def test_unknown_adapter_name():
     with pytest.raises(PluginError, match="adapter 'nope' is not installed; installed adapters: .*example"):
         AdapterManager("nope")
+
+
+def test_register_plugin_by_hand(monkeypatch):
+    from fsn_plugin import plugins
+
+    monkeypatch.setattr(plugins, "_registry", build_registry())
+
+    class Manual:
+        @hookimpl
+        def fsn_register_scores(self, register):
+            register("endpoint_x", lambda pred, gt, mask, horizons: (pred - gt)[..., [h - 1 for h in horizons], 0].abs())
+
+    plugins.register_plugin(Manual(), name="manual scores")
+    assert plugins.get_registry().scores["endpoint_x"].source == "manual scores"
+    import torch
+
+    from fsn_plugin.score.scores import horizon_scores
+
+    gt = torch.zeros(1, 30, 2)
+    pred = torch.ones(1, 1, 30, 2)
+    assert torch.allclose(horizon_scores(pred, gt, [5, 10], score="endpoint_x"), torch.tensor([[1 / 5, 1 / 10]]))
