@@ -1,7 +1,7 @@
 """``fsn bench data``: Argoverse 1 preprocessing and cached loading on the shared sample, side by side.
 
 Preprocessing is the reader (CSV, city-map lane query) plus writing the cache; loading is reading every
-scene back from the cache. Peak memory of preprocessing is measured in fresh processes for 100 and
+scene back from the cache (after one ``np.load`` has paid the process's one-time cost of numpy's loader). Peak memory of preprocessing is measured in fresh processes for 100 and
 1,000 sequences: it must stay flat (packs are written as they fill, nothing accumulates).
 """
 from __future__ import annotations
@@ -12,6 +12,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from fsn_plugin.bench import AV1_TRAIN_SEQUENCES, shared_data_root
 
@@ -54,6 +56,7 @@ def bench_data(quick: bool = False) -> str:
             lines.append(f"| preprocess, {workers} worker(s) | {total} | {run['seconds']:.2f} | {rate:.0f} | "
                          f"{rate / workers:.0f} | {peak:.0f} |")
         cache = SceneCache(Path(tmp) / "w1")
+        np.load(next((Path(tmp) / "w1").glob("*/*.meta.npy")))  # a one-time cost of the process, not per scene
         loads = []
         for label in ("first pass: opens the packs", "second pass"):
             began = time.perf_counter()
