@@ -106,18 +106,16 @@ def horizon_scores(pred: Tensor | Mapping[int, Tensor], gt: Tensor, horizons: Se
     missing = [f for f in horizons if f not in steps]
     if missing:
         raise ValueError(f"pred: no prediction for horizons {missing}")
-    columns = []
     for f in horizons:
         p = steps[f]
         if p.dim() != 4 or p.shape[0] != gt.shape[0] or p.shape[2] < f or p.shape[3] != gt.shape[2]:
             raise ValueError(f"pred: expected [N={gt.shape[0]}, K, >={f}, {gt.shape[2]}] at horizon {f}, "
                              f"got {tuple(p.shape)}")
+    target, mask = gt.unsqueeze(1), None if gt_mask is None else gt_mask.unsqueeze(1)  # broadcast over modes
     if isinstance(pred, Tensor):
-        distances = score_fn(pred, gt.unsqueeze(1), None if gt_mask is None else gt_mask.unsqueeze(1), horizons)
+        distances = score_fn(pred, target, mask, horizons)
     else:
-        for f in horizons:
-            columns.append(score_fn(steps[f], gt.unsqueeze(1), None if gt_mask is None else gt_mask.unsqueeze(1), [f]))
-        distances = torch.cat(columns, -1)  # [N, K, H]
+        distances = torch.cat([score_fn(steps[f], target, mask, [f]) for f in horizons], -1)  # [N, K, H]
     per_step = distances / torch.as_tensor(horizons, dtype=distances.dtype, device=distances.device)
     if gt_mask is not None:  # a horizon whose last ground-truth step is missing cannot be scored
         per_step = per_step.masked_fill(~gt_mask[:, [f - 1 for f in horizons]].unsqueeze(1), float("inf"))
