@@ -334,3 +334,168 @@ def test_prepare_killed_midway_leaves_whole_packs_and_resumes(synthetic_data, tm
 def test_scene_cache_without_index(tmp_path):
     with pytest.raises(DataError, match="no cache index"):
         SceneCache(tmp_path)
+
+
+# ---------------------------------------------------------------- bad inputs built from the shared real samples
+
+@pytest.fixture
+def interaction_real(real_data, tmp_path):
+    """A copy of the INTERACTION test scenario as a recorded track file with its map, to be damaged by a test."""
+    source = real_data / "interaction-testscenario"
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    shutil.copy(source / "TestScenarioForScripts.osm", maps)
+    path = tmp_path / "recorded_trackfiles" / "TestScenarioForScripts" / "vehicle_tracks_000.csv"
+    path.parent.mkdir(parents=True)
+    shutil.copy(source / "vehicle_tracks_000.csv", path)
+    return path, InteractionReader(maps)
+
+
+def set_field(line: str, column: int, value: str) -> str:
+    fields = line.split(",")
+    fields[column] = value
+    return ",".join(fields)
+
+
+# columns: track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width
+INTERACTION_TRACK_DAMAGE = [
+    (lambda ls: [",".join(l.split(",")[:5] + l.split(",")[6:]) for l in ls], "missing column", "y"),
+    (lambda ls: ls[:4] + [set_field(ls[4], 4, "nan")] + ls[5:], "non-finite value", "line 5: x='nan'"),
+    (lambda ls: ls[:4] + [set_field(ls[3], 6, "11")] + ls[4:], "duplicate row", "line 5: track 1 at frame 3"),
+    (lambda ls: ls[:-1] + [ls[-1][:9]], "bad row", "line 171: 3 fields, header has 11"),
+    (lambda ls: [ls[0]], "empty file", "a header and no rows"),
+    (lambda ls: ls[:6] + [set_field(ls[6], 6, "inf")] + ls[7:], "non-finite value", "line 7: vx='inf'"),
+    (lambda ls: ls[:6] + [set_field(ls[6], 7, "-inf")] + ls[7:], "non-finite value", "line 7: vy='-inf'"),
+    (lambda ls: ls[:6] + [set_field(ls[6], 8, "inf")] + ls[7:], "non-finite value", "line 7: psi_rad='inf'"),
+    (lambda ls: ls[:3] + [set_field(ls[3], 1, "3.5")] + ls[4:], "non-integer frame", "line 4: frame_id='3.5'"),
+    (lambda ls: ls[:-1] + [ls[-1] + ls[0]] + ls[1:], "bad row", "line 171: 21 fields, header has 11 (the header "
+                                                                "follows a row without a line break"),
+    (lambda ls: ls + ls, "bad row", "line 172: the header again"),
+]
+
+
+@pytest.mark.parametrize("edit, reason, where", INTERACTION_TRACK_DAMAGE)
+def test_interaction_bad_track_file_is_named_or_skipped_and_counted(interaction_real, tmp_path, edit, reason, where):
+    good, reader = interaction_real
+    bad = good.with_name("vehicle_tracks_001.csv")
+    shutil.copy(good, bad)
+    rewrite(bad, edit)
+    with pytest.raises(DataError) as caught:
+        reader.read(bad)
+    message = str(caught.value)
+    assert caught.value.reason == reason and message.startswith(str(bad)) and where in message, message
+    assert len(message.splitlines()) == 1
+    summary = prepare(reader, [good, bad], tmp_path / "cache", lenient=True, progress=False, log=lambda m: None)
+    assert summary.kept == 7 and dict(summary.skipped) == {reason: 1}  # 7 windows of 40 frames in 1..100
+    assert len(SceneCache(tmp_path / "cache")) == 7
+
+
+def test_interaction_location_without_a_map_is_skipped_in_lenient_runs(interaction_real, tmp_path):
+    good, reader = interaction_real
+    bad = good.parents[1] / "NoSuchPlace" / good.name
+    bad.parent.mkdir()
+    shutil.copy(good, bad)
+    with pytest.raises(DataError, match="unknown map: no NoSuchPlace.osm_xy or NoSuchPlace.osm"):
+        reader.read(bad)
+    summary = prepare(reader, [bad, good], tmp_path / "cache", lenient=True, progress=False, log=lambda m: None)
+    assert summary.kept == 7 and dict(summary.skipped) == {"unknown map": 1}
+
+
+def test_interaction_case_file_of_two_glued_copies(interaction_real, tmp_path):
+    """A public case file holds two copies, the second header right after a row without a line break."""
+    track_file, reader = interaction_real
+    lines = track_file.read_text().splitlines()
+    rows = [f"{1 + (int(l.split(',')[1]) - 1) // 40},{l}" for l in lines[1:] if int(l.split(",")[1]) <= 80]
+    clean = write_csv(tmp_path / "val" / "TestScenarioForScripts_val.csv", ["case_id"] + lines[0].split(","),
+                      [[r] for r in rows])
+    expected = reader.read(clean).scenes
+    assert len(expected) == 2
+    copy = clean.read_text().rstrip("\n")
+    glued = clean.with_name("TestScenarioForScripts_train.csv")
+    glued.write_text(copy + copy + "\n")
+    with pytest.raises(DataError, match=f"bad row: line {len(rows) + 1}: .*the header follows a row without"):
+        reader.read(glued)
+    result = reader.read(glued, lenient=True)
+    assert result.notes == {"bad lines left out": 1, "duplicate rows removed": len(rows) - 1} and not result.skipped
+    assert len(result.scenes) == len(expected)
+    for got, want in zip(result.scenes, expected):
+        for key, value in want.to_arrays().items():
+            if key != "source":
+                assert np.array_equal(got.to_arrays()[key], value, equal_nan=value.dtype.kind == "f"), key
+
+
+@pytest.mark.parametrize("edit, reason", [
+    (lambda s: s.replace('<relation id="20"', '<relation id="twenty"'), "bad lanelet: relation id 'twenty' is not"),
+    (lambda s: s.replace('<relation id="20"', '<relation'), "bad lanelet: relation id None is not an integer"),
+    (lambda s: s.replace('<tag k="type" v="lanelet" />', ''), "map without lanelets: no relation of type lanelet"),
+    (lambda s: s.replace('lat="0.00003613932"', 'lat="north"'), "bad map node"),
+    (lambda s: s[:300], "unreadable map"),
+])
+def test_interaction_bad_lanelet_maps(interaction_real, edit, reason):
+    path, reader = interaction_real
+    osm = reader.map_dir / "TestScenarioForScripts.osm"
+    osm.write_text(edit(osm.read_text()))
+    with pytest.raises(DataError, match=reason) as caught:
+        reader.read(path)
+    assert str(caught.value).startswith(str(osm)) and len(str(caught.value).splitlines()) == 1
+    assert [e.reason for e in reader.read(path, lenient=True).skipped] == [caught.value.reason]
+
+
+@pytest.fixture
+def av1_real(real_data, tmp_path):
+    """A copy of one real Argoverse 1 sequence (its AV and AGENT tracks known), to be damaged by a test."""
+    source = sorted((real_data / "argoverse1" / "forecasting" / "train" / "data").glob("*.csv"))[0]
+    path = tmp_path / "seq" / source.name
+    path.parent.mkdir()
+    shutil.copy(source, path)
+    return path, Argoverse1Reader(real_data / "argoverse1" / "map_centerlines")
+
+
+def same_scene(a: Scene, b: Scene) -> bool:
+    return all(np.array_equal(value, b.to_arrays()[key], equal_nan=value.dtype.kind == "f")
+               for key, value in a.to_arrays().items())
+
+
+@pytest.mark.parametrize("encode", [
+    lambda text: "\ufeff" + text,  # a UTF-8 byte-order mark
+    lambda text: "\n".join(",".join(f'"{f}"' for f in line.split(",")) for line in text.splitlines()) + "\n",
+    lambda text: text.replace("\n", "\r\n"),
+])
+def test_argoverse1_valid_csv_variants_read_alike(av1_real, encode):
+    path, reader = av1_real
+    original = reader.read_scene(path)
+    path.write_text(encode(path.read_text()), encoding="utf-8")
+    assert same_scene(reader.read_scene(path), original)
+
+
+def test_argoverse1_suspicious_files_are_kept_with_counted_warnings(av1_real, tmp_path):
+    path, reader = av1_real
+    lines = path.read_text().splitlines()
+    others = next(l.split(",")[1] for l in lines[1:] if ",OTHERS," in l)
+    agent_rows = [k for k, l in enumerate(lines) if ",AGENT," in l]
+    stamps = sorted({l.split(",")[0] for l in lines[1:]}, key=float)
+    variants = {
+        "two_av": [l.replace(",OTHERS,", ",AV,") if l.split(",")[1] == others else l for l in lines],
+        "agent_gap": [l for k, l in enumerate(lines) if not (k in agent_rows and l.split(",")[0] == stamps[5])],
+        "far": lines[:1] + [set_field(lines[1], 3, "1e12")] + lines[2:],
+    }
+    for name, edited in variants.items():
+        (path.parent / f"{name}.csv").write_text("\n".join(edited) + "\n")
+    files = [path] + [path.parent / f"{name}.csv" for name in variants]
+    logged = []
+    summary = prepare(reader, files, tmp_path / "cache", progress=False, log=logged.append)
+    assert summary.kept == 4 and not summary.skipped
+    assert dict(summary.notes) == {"files with several AV tracks (the first is the AV)": 1,
+                                   "AGENT tracks missing observed steps": 1, "files with coordinates beyond 1e6 m": 1}
+    assert "; 1 files with several AV tracks (the first is the AV)" in logged[0]
+    original, two_av = reader.read_scene(path), reader.read_scene(files[1])
+    assert original.object_types[original.av_index] == "AV" and two_av.av_index == original.av_index
+
+
+def test_argoverse1_messages_print_plain_numbers(av1_real):
+    path, reader = av1_real
+    rewrite(path, lambda ls: ls[:3] + [ls[2]] + ls[3:])
+    with pytest.raises(DataError) as caught:
+        reader.read_scene(path)
+    stamp = path.read_text().splitlines()[2].split(",")[0]
+    assert f"at timestamp {float(stamp)}" in str(caught.value) and "np." not in str(caught.value)

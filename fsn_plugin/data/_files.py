@@ -1,6 +1,9 @@
 """What the readers share: CSV rows with the file and line in every error, folder checks, one-scene files."""
 from __future__ import annotations
 
+import csv
+import io
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -15,36 +18,88 @@ def require_dir(folder: str | Path) -> Path:
     return folder
 
 
-def read_csv_rows(path: Path) -> tuple[list[str], list[list[str]]]:
-    """The header and the rows (fields split on commas) of a CSV file; the row of line k is ``rows[k - 2]``."""
+@dataclass
+class CsvRows:
+    """A CSV file's header and rows (fields unquoted and stripped).
+
+    Attributes:
+        header: the column names.
+        rows: the rows with as many fields as the header.
+        lines: [R] the 1-based line number of each row (the header is line 1).
+        dropped: lines left out with ``lenient`` (wrong field count or the header again), one message each.
+    """
+
+    header: list[str]
+    rows: list[list[str]]
+    lines: list[int]
+    dropped: list[str] = field(default_factory=list)
+
+
+def read_csv_rows(path: Path, lenient: bool = False) -> CsvRows:
+    """Read a CSV file (UTF-8 with or without a byte-order mark, quoted fields allowed).
+
+    A row whose field count differs from the header's, or that repeats the header, raises
+    :class:`DataError` naming its line, or with ``lenient`` is left out and listed in ``dropped``.
+    """
     try:
-        lines = path.read_text().splitlines()
+        text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as error:
         raise DataError(path, "unreadable file", str(error)) from None
-    if not lines:
+    rows = csv.reader(io.StringIO(text))
+    try:
+        parsed = [(rows.line_num, [f.strip() for f in row]) for row in rows]
+    except csv.Error as error:
+        raise DataError(path, "unreadable file", str(error)) from None
+    parsed = [(k, row) for k, row in parsed if any(row)]
+    if not parsed:
         raise DataError(path, "empty file", "no header")
-    header = [h.strip() for h in lines[0].split(",")]
-    rows = [line.split(",") for line in lines[1:] if line.strip()]
-    bad = next((i for i, r in enumerate(rows) if len(r) != len(header)), None)
-    if bad is not None:
-        raise DataError(path, "bad row", f"line {bad + 2}: {len(rows[bad])} fields, header has {len(header)}")
-    return header, rows
+    header = parsed[0][1]
+    out = CsvRows(header, [], [])
+    for k, row in parsed[1:]:
+        problem = _row_problem(row, header)
+        if problem is None:
+            out.rows.append(row)
+            out.lines.append(k)
+        elif lenient:
+            out.dropped.append(f"line {k}: {problem}")
+        else:
+            raise DataError(path, "bad row", f"line {k}: {problem}")
+    if not out.rows:
+        raise DataError(path, "empty file", f"a header and no readable rows ({len(out.dropped)} bad)" if out.dropped
+                        else "a header and no rows")
+    return out
+
+
+def _row_problem(row: list[str], header: list[str]) -> str | None:
+    if row == header:
+        return "the header again (two files joined?)"
+    if len(row) == len(header):
+        return None
+    glued = len(row) > len(header) and row[-len(header) + 1:] == header[1:]
+    return f"{len(row)} fields, header has {len(header)}" + \
+        (" (the header follows a row without a line break: two files joined?)" if glued else "")
 
 
 class OneScenePerFile:
-    """Readers whose files hold one record each: ``read`` wraps ``read_scene``."""
+    """Readers whose files hold one record each: ``read`` and ``read_scene`` wrap ``read_noted``."""
+
+    def read_noted(self, path: Path) -> tuple[Scene, dict[str, int]]:
+        """The file's scene and counted warnings about it (e.g. ``{"files with several AV tracks": 1}``)."""
+        raise NotImplementedError
 
     def read_scene(self, path: str | Path) -> Scene:
-        raise NotImplementedError
+        """The file's scene; a bad file raises :class:`DataError`."""
+        return self.read_noted(Path(path))[0]
 
     def read(self, path: str | Path, lenient: bool = False) -> ReadResult:
         """The file's scene; a bad file raises :class:`DataError`, or is skipped and counted when ``lenient``."""
         try:
-            return ReadResult([self.read_scene(path)])
+            scene, notes = self.read_noted(Path(path))
         except DataError as error:
             if not lenient:
                 raise
             return ReadResult([], [error])
+        return ReadResult([scene], [], notes)
 
 
 def on_grid(track: np.ndarray, step: np.ndarray, shape: tuple[int, int], values, fill=np.nan) -> np.ndarray:

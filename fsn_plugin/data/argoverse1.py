@@ -16,10 +16,11 @@ from fsn_plugin.data.scene import DataError, Scene
 
 COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
 OBJECT_TYPES = ("AGENT", "AV", "OTHERS")
+FAR_M = 1e6  # a coordinate beyond this (m) is counted as a warning: city frames span a few km
 
 
-def _numbers(path: Path, name: str, values: list[str]) -> np.ndarray:
-    """A float column; the error names the first bad row (line numbers count the header as 1)."""
+def _numbers(path: Path, name: str, values: list[str], lines: list[int]) -> np.ndarray:
+    """A float column; the error names the line of the first bad value."""
     try:
         column = np.array(values, dtype=np.float64)
     except ValueError:
@@ -27,11 +28,11 @@ def _numbers(path: Path, name: str, values: list[str]) -> np.ndarray:
             try:
                 float(value)
             except ValueError:
-                raise DataError(path, "non-numeric value", f"line {row + 2}: {name}={value!r}") from None
+                raise DataError(path, "non-numeric value", f"line {lines[row]}: {name}={value!r}") from None
         raise
     bad = np.flatnonzero(~np.isfinite(column))
     if len(bad):
-        raise DataError(path, "non-finite value", f"line {bad[0] + 2}: {name}={values[bad[0]]!r}")
+        raise DataError(path, "non-finite value", f"line {lines[bad[0]]}: {name}={values[bad[0]]!r}")
     return column
 
 
@@ -58,26 +59,23 @@ class Argoverse1Reader(OneScenePerFile):
         return sorted(require_dir(folder).glob("*.csv"),
                       key=lambda p: (0, int(p.stem), "") if p.stem.isdigit() else (1, 0, p.stem))
 
-    def read_scene(self, path: str | Path) -> Scene:
-        path = Path(path)
-        header, rows = read_csv_rows(path)
+    def read_noted(self, path: Path) -> tuple[Scene, dict[str, int]]:
+        table = read_csv_rows(path)
+        header, rows = table.header, table.rows
         missing = [c for c in COLUMNS if c not in header]
         if missing:
             raise DataError(path, "missing column", f"{', '.join(missing)} (header: {','.join(header)!r})")
-        if not rows:
-            raise DataError(path, "too few steps", "no rows")
         columns = dict(zip(header, zip(*rows)))
-        stamps = _numbers(path, "TIMESTAMP", columns["TIMESTAMP"])
-        xy = np.stack([_numbers(path, "X", columns["X"]), _numbers(path, "Y", columns["Y"])], 1)
-        tracks = [t.strip() for t in columns["TRACK_ID"]]
-        types = [t.strip() for t in columns["OBJECT_TYPE"]]
-        cities = {c.strip() for c in columns["CITY_NAME"]}
+        stamps = _numbers(path, "TIMESTAMP", columns["TIMESTAMP"], table.lines)
+        xy = np.stack([_numbers(path, "X", columns["X"], table.lines),
+                       _numbers(path, "Y", columns["Y"], table.lines)], 1)
+        tracks, types, cities = list(columns["TRACK_ID"]), list(columns["OBJECT_TYPE"]), set(columns["CITY_NAME"])
         if len(cities) != 1:
             raise DataError(path, "mixed cities", f"CITY_NAME takes values {sorted(cities)}")
         city = cities.pop()
         unknown_type = next((i for i, t in enumerate(types) if t not in OBJECT_TYPES), None)
         if unknown_type is not None:
-            raise DataError(path, "unknown object type", f"line {unknown_type + 2}: {types[unknown_type]!r}")
+            raise DataError(path, "unknown object type", f"line {table.lines[unknown_type]}: {types[unknown_type]!r}")
 
         times, step = np.unique(stamps, return_inverse=True)
         expected = self.num_observed + (self.num_future if self.with_future else 0)
@@ -93,13 +91,13 @@ class Argoverse1Reader(OneScenePerFile):
         if len(seen) != len(key):
             dup = np.setdiff1d(np.arange(len(key)), first)[0]
             original = first[np.searchsorted(seen, key[dup])]
-            raise DataError(path, "duplicate row", f"lines {original + 2} and {dup + 2}: track {tracks[dup]} "
-                            f"at timestamp {stamps[dup]!r}")
+            raise DataError(path, "duplicate row", f"lines {table.lines[original]} and {table.lines[dup]}: track {tracks[dup]} "
+                            f"at timestamp {float(stamps[dup])}")
         num_tracks = len(order)
         track_type = np.array(["OTHERS"] * num_tracks, dtype=object)
         for i, t in enumerate(types):
             if track_type[track[i]] != "OTHERS" and track_type[track[i]] != t:
-                raise DataError(path, "inconsistent object type", f"line {i + 2}: track {tracks[i]} is "
+                raise DataError(path, "inconsistent object type", f"line {table.lines[i]}: track {tracks[i]} is "
                                 f"{track_type[track[i]]} and {t}")
             if t != "OTHERS":
                 track_type[track[i]] = t
@@ -108,6 +106,8 @@ class Argoverse1Reader(OneScenePerFile):
             raise DataError(path, "no focal agent" if not len(agents) else "several focal agents",
                             f"{len(agents)} AGENT tracks")
         av = np.flatnonzero(track_type == "AV")
+        notes = {"files with several AV tracks (the first is the AV)": int(len(av) > 1),
+                 "files with coordinates beyond 1e6 m": int(bool((np.abs(xy) > FAR_M).any()))}
 
         grid = tracks_on_grid(track, step, (num_tracks, expected), xy)
         positions, valid = grid["positions"], grid["valid"]
@@ -115,7 +115,9 @@ class Argoverse1Reader(OneScenePerFile):
         index = city_index(str(find_city_map(self.map_dir, city, path)))
         lanes = index.lanes.subset(index.near(now, self.radius_m))
         focal = track_type == "AGENT"
+        notes["AGENT tracks missing observed steps"] = int(not valid[agents[0], :self.num_observed].all())
         return Scene(dataset=self.dataset, source=str(path), scene_id=path.stem, city=city, timestamps=times,
                      num_observed=self.num_observed, track_ids=np.array(list(order), dtype=str),
                      object_types=track_type.astype(str), positions=positions, valid=valid, focal=focal,
-                     scored=focal.copy(), av_index=int(av[0]) if len(av) else -1, lanes=lanes)
+                     scored=focal.copy(), av_index=int(av[0]) if len(av) else -1, lanes=lanes), \
+            {note: n for note, n in notes.items() if n}

@@ -64,8 +64,7 @@ class Argoverse2Reader(OneScenePerFile):
     def files(self, folder: str | Path) -> list[Path]:
         return sorted(require_dir(folder).glob("*/scenario_*.parquet"))
 
-    def read_scene(self, path: str | Path) -> Scene:
-        path = Path(path)
+    def read_noted(self, path: Path) -> tuple[Scene, dict[str, int]]:
         try:
             import pyarrow.parquet as pq
         except ImportError:
@@ -119,4 +118,4 @@ class Argoverse2Reader(OneScenePerFile):
                      city=str(data["city"][0]), timestamps=stamps, num_observed=self.num_observed, track_ids=ids,
                      object_types=kinds.astype(str), positions=positions, valid=valid, focal=category == 3,
                      scored=category >= 2, av_index=int(av[0]) if len(av) else -1, lanes=lanes,
-                     heading=grid["heading"], velocity=grid["velocity"])
+                     heading=grid["heading"], velocity=grid["velocity"]), {}

@@ -91,7 +91,7 @@ def load_lanelet_map(path: str) -> LaneMap:
     ways = {}
     for way in root.iter("way"):
         try:
-            ways[way.attrib["id"]] = [where[nd.attrib["ref"]] for nd in way.iter("nd")]
+            ways[way.attrib.get("id")] = [where[nd.attrib["ref"]] for nd in way.iter("nd")]
         except KeyError as error:
             raise DataError(path, "bad map way", f"way {way.attrib.get('id')}: unknown node {error}") from None
     lane_ids, polylines, bounds = [], [], []
@@ -99,6 +99,10 @@ def load_lanelet_map(path: str) -> LaneMap:
         tags = {t.attrib.get("k"): t.attrib.get("v") for t in relation.iter("tag")}
         if tags.get("type") != "lanelet":
             continue
+        try:
+            lane_id = int(relation.attrib["id"])
+        except (KeyError, ValueError):
+            raise DataError(path, "bad lanelet", f"relation id {relation.attrib.get('id')!r} is not an integer") from None
         roles = {m.attrib.get("role"): m.attrib.get("ref") for m in relation.iter("member")}
         if roles.get("left") not in ways or roles.get("right") not in ways:
             raise DataError(path, "bad lanelet", f"relation {relation.attrib.get('id')}: left/right way missing")
@@ -113,9 +117,11 @@ def load_lanelet_map(path: str) -> LaneMap:
         if direction[0] * side[1] - direction[1] * side[0] < 0:  # "left" lies right of travel: drive the other way
             left, right, lp, rp = left[::-1], right[::-1], lp[::-1], rp[::-1]
         count = max(len(lp), len(rp))
-        lane_ids.append(int(relation.attrib["id"]))
+        lane_ids.append(lane_id)
         polylines.append((_resample(lp, count) + _resample(rp, count)) / 2)
         bounds.append((left[0], right[0], left[-1], right[-1]))
+    if not lane_ids:
+        raise DataError(path, "map without lanelets", "no relation of type lanelet")
     starts = {}
     for k, (left0, right0, _, _) in enumerate(bounds):
         starts.setdefault((left0, right0), []).append(k)
@@ -124,6 +130,7 @@ def load_lanelet_map(path: str) -> LaneMap:
 
 
 def _floats(path: Path, name: str, values, lines, optional: bool = False) -> np.ndarray:
+    """A float column; values of an ``optional`` one may be empty or NaN (missing), never infinite."""
     out = np.empty(len(values))
     for k, value in enumerate(values):
         text = value.strip()
@@ -134,7 +141,7 @@ def _floats(path: Path, name: str, values, lines, optional: bool = False) -> np.
             out[k] = float(text)
         except ValueError:
             raise DataError(path, "non-numeric value", f"line {lines[k]}: {name}={value!r}") from None
-        if not optional and not math.isfinite(out[k]):
+        if not math.isfinite(out[k]) and not (optional and math.isnan(out[k])):
             raise DataError(path, "non-finite value", f"line {lines[k]}: {name}={value!r}")
     return out
 
@@ -179,30 +186,56 @@ class InteractionReader:
         raise DataError(path, "unknown map", f"no {location}.osm_xy or {location}.osm in {self.map_dir}")
 
     def read(self, path: str | Path, lenient: bool = False) -> ReadResult:
+        """The scenes of a track or case file.
+
+        A bad file raises :class:`DataError`; with ``lenient`` it is skipped and counted instead, except
+        that in a case file a bad case is skipped alone and a bad line (wrong field count, the header
+        again: two copies of the file joined) is left out and counted as "bad lines left out".
+        """
         path = Path(path)
-        header, rows = read_csv_rows(path)
-        case_file = "case_id" in header
-        missing = [c for c in ("case_id",) * case_file + TRACK_COLUMNS if c not in header]
-        if missing:
-            raise DataError(path, "missing column", ", ".join(missing))
-        lanes = self._lanes(self._location(path, case_file), path)
-        index = LaneIndex(lanes)
-        if case_file:
-            return self._cases(path, header, rows, lanes, index, lenient)
-        return self._windows(path, header, rows, lanes, index)
+        try:
+            table = read_csv_rows(path, lenient)
+            case_file = "case_id" in table.header
+            if table.dropped and not case_file:
+                raise DataError(path, "bad row", table.dropped[0])
+            missing = [c for c in ("case_id",) * case_file + TRACK_COLUMNS if c not in table.header]
+            if missing:
+                raise DataError(path, "missing column", ", ".join(missing))
+            lanes = self._lanes(self._location(path, case_file), path)
+            index = LaneIndex(lanes)
+            result = self._cases(path, table, lanes, index, lenient) if case_file else \
+                self._windows(path, table, lanes, index)
+        except DataError as error:
+            if not lenient:
+                raise
+            return ReadResult([], [error])
+        if table.dropped:
+            result.notes["bad lines left out"] = len(table.dropped)
+        return result
 
     def _table(self, path: Path, header: list[str], rows: list[list[str]], lines: list[int]) -> dict:
         """Typed columns of rows (``lines`` are their 1-based line numbers)."""
         columns = dict(zip(header, zip(*rows))) if rows else {h: () for h in header}
         table = {name: _floats(path, name, columns[name], lines) for name in ("frame_id", "timestamp_ms", "x", "y")}
+        fractional = np.flatnonzero(table["frame_id"] != np.round(table["frame_id"]))
+        if len(fractional):
+            k = fractional[0]
+            raise DataError(path, "non-integer frame", f"line {lines[k]}: frame_id={columns['frame_id'][k]!r}")
+        table["frame_id"] = table["frame_id"].astype(np.int64)
         for name in ("vx", "vy") + OPTIONAL_COLUMNS:
             table[name] = _floats(path, name, columns[name], lines, optional=True) if name in columns \
                 else np.full(len(rows), np.nan)
-        table["track_id"] = np.array([t.strip() for t in columns["track_id"]])
-        table["agent_type"] = np.array([t.strip() for t in columns["agent_type"]])
+        table["track_id"] = np.array(columns["track_id"], dtype=str)
+        table["agent_type"] = np.array(columns["agent_type"], dtype=str)
         for flag in ("track_to_predict", "interesting_agent"):
             if flag in columns:
                 table[flag] = _floats(path, flag, columns[flag], lines, optional=True)
+        key = np.char.add(np.char.add(table["track_id"], "/"), table["frame_id"].astype(str))
+        unique, first = np.unique(key, return_index=True)
+        if len(unique) != len(key):
+            dup = np.setdiff1d(np.arange(len(key)), first)[0]
+            raise DataError(path, "duplicate row", f"line {lines[dup]}: track {table['track_id'][dup]} at frame "
+                                                   f"{table['frame_id'][dup]} appears twice")
         return table
 
     def _scene(self, path: Path, scene_id: str, city: str, table: dict, first_frame: int, steps: int,
@@ -236,29 +269,30 @@ class InteractionReader:
                      lanes=lanes.subset(index.near(now, self.radius_m)), heading=grid["heading"],
                      velocity=grid["velocity"], size=size)
 
-    def _cases(self, path, header, rows, lanes, index, lenient) -> ReadResult:
+    def _cases(self, path, csv_rows, lanes, index, lenient) -> ReadResult:
+        header, rows, lines = csv_rows.header, csv_rows.rows, csv_rows.lines
         location = self._location(path, True)
         position = header.index("case_id")
         order: dict[str, list[int]] = {}
         for k, row in enumerate(rows):
-            order.setdefault(row[position].strip(), []).append(k)
+            order.setdefault(row[position], []).append(k)
         result = ReadResult([], [], {})
         removed = 0
         for case, members in order.items():
             try:
                 unique, seen = [], {}
                 for k in members:
-                    key = tuple(v.strip() for v in rows[k])
-                    ident = (rows[k][header.index("track_id")].strip(), rows[k][header.index("frame_id")].strip())
+                    key = tuple(rows[k])
+                    ident = (rows[k][header.index("track_id")], rows[k][header.index("frame_id")])
                     if ident in seen:
                         if seen[ident] != key:
-                            raise DataError(path, "duplicate row", f"line {k + 2}: track {ident[0]} frame {ident[1]} "
+                            raise DataError(path, "duplicate row", f"line {lines[k]}: track {ident[0]} frame {ident[1]} "
                                                                    f"of case {case} differs from an earlier row")
                         removed += 1
                         continue
                     seen[ident] = key
                     unique.append(k)
-                table = self._table(path, header, [rows[k] for k in unique], [k + 2 for k in unique])
+                table = self._table(path, header, [rows[k] for k in unique], [lines[k] for k in unique])
                 frames = np.unique(table["frame_id"])
                 first, span = int(frames[0]), int(frames[-1] - frames[0]) + 1
                 expected = (self.num_observed + self.num_future, self.num_observed)
@@ -279,19 +313,11 @@ class InteractionReader:
             result.notes["duplicate rows removed"] = removed
         return result
 
-    def _windows(self, path, header, rows, lanes, index) -> ReadResult:
+    def _windows(self, path, csv_rows, lanes, index) -> ReadResult:
         location = self._location(path, False)
-        table = self._table(path, header, rows, list(range(2, len(rows) + 2)))
-        key = np.char.add(np.char.add(table["track_id"], "/"), table["frame_id"].astype(np.int64).astype(str))
-        unique, first = np.unique(key, return_index=True)
-        if len(unique) != len(key):
-            dup = np.setdiff1d(np.arange(len(key)), first)[0]
-            raise DataError(path, "duplicate row", f"line {dup + 2}: track {table['track_id'][dup]} at frame "
-                                                   f"{int(table['frame_id'][dup])} appears twice")
+        table = self._table(path, csv_rows.header, csv_rows.rows, csv_rows.lines)
         length = self.num_observed + self.num_future
         result = ReadResult([], [], {})
-        if not len(rows):
-            raise DataError(path, "too few steps", "no rows")
         low, high = int(table["frame_id"].min()), int(table["frame_id"].max())
         if high - low + 1 < length:
             raise DataError(path, "too few steps", f"frames {low}..{high} hold no window of {length}")
