@@ -40,8 +40,8 @@ def main(steps: int) -> None:
     for step in range(steps):
         batch = batches[step % len(batches)]
         with torch.no_grad():  # labels: the best horizon of each agent under the model's own predictions
-            own = fsn.fsn.adapted.own_prediction(batch)
-            target = fsn.fsn.adapted.targets(batch)
+            own = fsn.fsn.backbone.backbone_prediction(batch)
+            target = fsn.fsn.backbone.targets(batch)
             labels = horizon_labels(horizon_scores(own.traj, target.future, HORIZONS, gt_mask=target.valid), HORIZONS)
         with fsn.fsn.observe() as seen:  # your own forward and loss, as they are
             traj, logits = model(batch)

@@ -16,7 +16,8 @@ import torch
 
 from fsn_plugin.bench import shared_data_root
 from fsn_plugin.plugins import AdapterManager
-from fsn_plugin.retrofit import Adapted, FlexiSteps
+from fsn_plugin.backbone import BackboneView
+from fsn_plugin.retrofit import FlexiSteps
 from fsn_plugin.types import move_batch
 
 BANK = (5, 10, 15, 20, 25, 30)
@@ -64,18 +65,18 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
     options = manager.hook.fsn_model_options()
     batches = _batches(manager, options, 2 if quick else 4, 8 if quick else 16, device)
     torch.manual_seed(0)
-    plain = Adapted(manager.hook.fsn_build_model(options=options, horizon=options["future_steps"]).to(device), manager)
+    plain = BackboneView(manager.hook.fsn_build_model(options=options, horizon=options["future_steps"]).to(device), manager)
     model = copy.deepcopy(plain.model)
     fsn = FlexiSteps(model, manager.adapter, BANK).to(device)
     fsn.warm_start_bank()
     plain_opt = torch.optim.AdamW(plain.model.parameters(), lr=1e-4)
     fsn_opt = torch.optim.AdamW(list(model.parameters()) + list(fsn.parameters()), lr=1e-4)
     generator = torch.Generator().manual_seed(0)
-    labels = [torch.tensor(BANK)[torch.randint(0, len(BANK), (fsn.adapted.targets(b).future.shape[0],),
+    labels = [torch.tensor(BANK)[torch.randint(0, len(BANK), (fsn.backbone.targets(b).future.shape[0],),
                                                generator=generator)].to(device) for b in batches]
 
     def plain_step(batch, _):
-        output, index = plain.own_output(batch)
+        output, index = plain.backbone_output(batch)
         terms = plain.loss(batch, output, index, options["future_steps"])
         return terms["reg"] + terms["cls"], plain_opt
 
@@ -126,7 +127,7 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
     state = {"plain": _state_bytes([plain.model]), "fsn": _state_bytes([model, fsn])}
     latency = {name: statistics.median(values) for name, values in infer.items()}
     mb = 1 / 2 ** 20
-    agents = sum(fsn.adapted.targets(b).future.shape[0] for b in batches) / len(batches)
+    agents = sum(fsn.backbone.targets(b).future.shape[0] for b in batches) / len(batches)
     lines = [f"adapter {adapter} on {device}, {len(batches)} batches of {batches[0].num_graphs if hasattr(batches[0], 'num_graphs') else '?'} "
              f"Argoverse 1 sequences ({agents:.0f} agents per batch), bank {BANK}, route all, lambda 0.5",
              "", "| | plain | FSN | FSN / plain | goal |", "|---|---|---|---|---|",

@@ -4,131 +4,27 @@
     out = fsn(batch)                 # each agent at its APM horizon
     out = fsn(batch, horizon=10)     # every agent through sub-decoder 10 (Table 1's fixed rows)
 
-The hooks sit on the two submodules the adapter names: a forward hook on the latent module records the
-APM input, a forward pre-hook on the decoder records its call. They do nothing unless a
-:class:`LatentTap` is capturing, so the model's own forward is unchanged.
+The hooks sit on the two submodules the adapter names (:mod:`fsn_plugin.capture`): a forward hook on
+the latent module records the APM input, a forward pre-hook on the decoder records its call. They record
+per call, only for FSN's own captures, so the model's own forward is unchanged in any thread.
+Training goes through ``forward`` (``mode="loss"``), so a DDP wrapper all-reduces FSN's gradients.
 """
 from __future__ import annotations
 
-import contextlib
-import copy
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from fsn_plugin.nn import APMHead, DynamicDecoderBank, RoutedGroup, kl_distillation
-from fsn_plugin.plugins import AdapterManager
-from fsn_plugin.types import AdapterSpec, DecoderCall, Prediction
+from fsn_plugin.backbone import BackboneView
+from fsn_plugin.capture import Recording
+from fsn_plugin.nn import APMHead, DynamicDecoderBank, RoutedGroup
+from fsn_plugin.objective import fsn_losses
+from fsn_plugin.types import DecoderCall, Prediction
 
-ROUTES = ("all", "label", "apm")
-
-
-class _Stop(Exception):
-    """Raised by the decoder pre-hook to end the backbone's forward once its decoder call is known."""
-
-
-class LatentTap:
-    """Hooks on a backbone that capture its latent [N, D] and its decoder call.
-
-    Args:
-        model: the backbone.
-        spec: where the latent and the decoder are (:class:`~fsn_plugin.types.AdapterSpec`).
-    """
-
-    def __init__(self, model: nn.Module, spec: AdapterSpec) -> None:
-        self.model = model
-        self.decoder = model.get_submodule(spec.decoder_path)
-        self.mode: str | None = None  # None: hooks idle; "observe": record; "stop": record, cut forward
-        self.latent: Tensor | None = None
-        self.call: DecoderCall | None = None
-        self._handles = [
-            model.get_submodule(spec.latent_path).register_forward_hook(self._on_latent),
-            self.decoder.register_forward_pre_hook(self._on_decoder, with_kwargs=True),
-        ]
-
-    def _on_latent(self, module: nn.Module, args: tuple, output: Tensor) -> None:
-        if self.mode:
-            self.latent = output
-
-    def _on_decoder(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
-        if self.mode:
-            self.call = DecoderCall(tuple(args), dict(kwargs))
-            if self.mode == "stop":
-                raise _Stop
-
-    @contextlib.contextmanager
-    def observe(self) -> Iterator[LatentTap]:
-        """Record the latent and decoder call of whatever backbone forward runs inside (it runs whole)."""
-        self.mode, self.latent, self.call = "observe", None, None
-        try:
-            yield self
-        finally:
-            self.mode = None
-
-    def captured(self) -> tuple[Tensor, DecoderCall]:
-        """The latent and decoder call recorded by the last forward."""
-        if self.latent is None or self.call is None:
-            raise RuntimeError("adapter: the backbone's forward did not run both the latent module and the "
-                               "decoder named by fsn_spec")
-        return self.latent, self.call
-
-    def encode(self, batch: Any) -> tuple[Tensor, DecoderCall]:
-        """Run the backbone up to its decoder; return the latent and the decoder call."""
-        self.mode, self.latent, self.call = "stop", None, None
-        try:
-            self.model(batch if isinstance(batch, Tensor) else copy.copy(batch))  # a forward may edit its batch
-        except _Stop:
-            pass
-        finally:
-            self.mode = None
-        return self.captured()
-
-    def remove(self) -> None:
-        """Detach the hooks."""
-        for handle in self._handles:
-            handle.remove()
-
-
-class Adapted:
-    """A backbone seen through its adapter: its tap and the adapter hooks bound to it.
-
-    The protocol runs the IT and IR baselines through this, and :class:`FlexiSteps` its bank.
-    """
-
-    def __init__(self, model: nn.Module, adapter: str | Any | AdapterManager) -> None:
-        self.model = model
-        self.manager = adapter if isinstance(adapter, AdapterManager) else AdapterManager(adapter)
-        self.spec: AdapterSpec = self.manager.hook.fsn_spec(model=model)
-        self.tap = LatentTap(model, self.spec)
-
-    def own_output(self, batch: Any) -> tuple[Any, Tensor]:
-        """The backbone's own decoder output on ``batch`` and the agents [N] it covers."""
-        latent, call = self.tap.encode(batch)
-        output = self.tap.decoder(*call.args, **call.kwargs)
-        return output, torch.arange(latent.shape[0], device=latent.device)
-
-    def own_prediction(self, batch: Any) -> Prediction:
-        """The backbone's own prediction of every agent (the IT / IR baselines)."""
-        return self.prediction(batch, *self.own_output(batch))
-
-    def prediction(self, batch: Any, output: Any, index: Tensor) -> Prediction:
-        return self.manager.hook.fsn_prediction(model=self.model, batch=batch, output=output, index=index)
-
-    def loss(self, batch: Any, output: Any, index: Tensor, horizon: int) -> dict[str, Tensor]:
-        return self.manager.hook.fsn_loss(model=self.model, batch=batch, output=output, index=index,
-                                          horizon=horizon)
-
-    def select(self, call: DecoderCall, index: Tensor) -> DecoderCall:
-        return self.manager.hook.fsn_select_agents(model=self.model, call=call, index=index)
-
-    def targets(self, batch: Any):
-        return self.manager.hook.fsn_targets(model=self.model, batch=batch)
-
-    def build_decoder(self, horizon: int) -> nn.Module:
-        return self.manager.hook.fsn_build_decoder(model=self.model, horizon=horizon)
+MODES = ("predict", "loss")
 
 
 @dataclass
@@ -153,8 +49,9 @@ class FSNOutput:
 class FlexiSteps(nn.Module):
     """FSN's parts for one backbone: the APM, the Dynamic Decoder bank, and the hooks that feed them.
 
-    The backbone is referenced (through ``adapted``), not owned as a submodule, so a backbone may own
-    its FlexiSteps (the trainer mixin does) without a module cycle.
+    The backbone is referenced (through ``backbone``, a :class:`~fsn_plugin.backbone.BackboneView`), not
+    owned as a submodule, so a backbone may own its FlexiSteps (the trainer mixin does) without a module
+    cycle. ``remove()`` (or leaving a ``with`` block on it) takes FSN's hooks off the backbone.
 
     Args:
         model: the backbone.
@@ -167,16 +64,27 @@ class FlexiSteps(nn.Module):
     def __init__(self, model: nn.Module, adapter: str | Any, horizons: Iterable[int],
                  bank_horizons: Iterable[int] | None = None, apm_hidden: int | None = None) -> None:
         super().__init__()
-        adapted = Adapted(model, adapter)
-        spec = adapted.spec
+        view = BackboneView(model, adapter)
+        spec = view.spec
         horizons = tuple(sorted(horizons))
         bank_horizons = tuple(sorted(bank_horizons)) if bank_horizons is not None else horizons
         for name, values in (("horizons", horizons), ("bank_horizons", bank_horizons)):
             if not values or values[0] < 1 or values[-1] > spec.future_steps:
+                view.remove()
                 raise ValueError(f"{name}: {values} must lie in 1..{spec.future_steps}, the backbone's horizon")
-        self.adapted, self.spec = adapted, spec  # plain attributes: the backbone is referenced, not owned
+        self.backbone, self.spec = view, spec  # plain attributes: the backbone is referenced, not owned
         self.apm = APMHead(spec.latent_dim, horizons, hidden=apm_hidden)
-        self.bank = DynamicDecoderBank(adapted.build_decoder, bank_horizons, spec.feature_path)
+        self.bank = DynamicDecoderBank(view.build_decoder, bank_horizons, spec.feature_path)
+
+    def remove(self) -> None:
+        """Take FSN's hooks off the backbone; this FlexiSteps cannot capture until ``backbone.attach()``."""
+        self.backbone.remove()
+
+    def __enter__(self) -> FlexiSteps:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.remove()
 
     @torch.no_grad()
     def warm_start_bank(self) -> None:
@@ -186,7 +94,7 @@ class FlexiSteps(nn.Module):
         the leading rows, which are its first steps when outputs are laid out step by step (true of HiVT's
         and the example's decoders). Other tensors keep their fresh initialisation.
         """
-        source = self.adapted.tap.decoder.state_dict()
+        source = self.backbone.decoder.state_dict()
         for decoder in self.bank.decoders.values():
             for key, value in decoder.state_dict().items():
                 src = source.get(key)
@@ -202,7 +110,7 @@ class FlexiSteps(nn.Module):
     def forward(self, batch: Any, horizon: int | Tensor | None = None) -> FSNOutput:
         """Predict a batch: each agent at its APM horizon (``horizon=None``), at a fixed horizon (int), or
         at given per-agent horizons ([N] long)."""
-        latent, call = self.adapted.tap.encode(batch)
+        latent, call = self.backbone.encode(batch)
         return self.decode(batch, latent, call, horizon)
 
     def requested(self, latent: Tensor, horizon: int | Tensor | None) -> Tensor:
@@ -219,7 +127,7 @@ class FlexiSteps(nn.Module):
     def decode(self, batch: Any, latent: Tensor, call: DecoderCall, horizon: int | Tensor | None = None) -> FSNOutput:
         """The bank and APM on an already captured latent and decoder call."""
         requested = self.requested(latent, horizon)
-        groups = self.bank(requested, call, self.adapted.select)
+        groups = self.bank(requested, call, self.backbone.select)
         return FSNOutput(self.assemble(batch, groups, requested), requested, groups, latent, self.apm(latent))
 
     def assemble(self, batch: Any, groups: Sequence[RoutedGroup], requested: Tensor) -> Prediction:
@@ -227,7 +135,7 @@ class FlexiSteps(nn.Module):
         n, steps = requested.shape[0], self.spec.future_steps
         traj = logits = None
         for group in groups:
-            part = self.adapted.prediction(batch, group.output, group.index)
+            part = self.backbone.prediction(batch, group.output, group.index)
             if traj is None:
                 traj = part.traj.new_full((n, part.traj.shape[1], steps, 2), float("nan"))
                 logits = part.logits.new_zeros(n, part.logits.shape[1])
@@ -239,98 +147,51 @@ class FlexiSteps(nn.Module):
     # ------------------------------------------------------------------ training
 
     def observe(self):
-        """Context manager: record the latent and decoder call of the backbone forward run inside it."""
-        return self.adapted.tap.observe()
+        """Context manager: record the latent and decoder call of the backbone forward run inside it;
+        hand the recording to :meth:`losses` as ``captured``."""
+        return self.backbone.observe()
 
-    def losses(self, batch: Any, labels: Tensor | None, *, route: str = "all", lambda_kl: float = 0.5,
-               temperature: float = 1.0, apm_weight: float = 0.0, captured: LatentTap | None = None
-               ) -> dict[str, Tensor]:
-        """The FSN training terms on a batch (Eq. 18 plus, optionally, the APM's own loss).
+    def losses(self, batch: Any, labels: Tensor | None, *, captured: Recording | None = None,
+               **options) -> dict[str, Tensor]:
+        """The FSN training terms on a batch (:func:`fsn_plugin.objective.fsn_losses`; ``options``:
+        route, lambda_kl, temperature, apm_weight).
 
         Args:
-            batch: the backbone's batch.
-            labels: [N] long label horizons (-1: none), or None (no KL, label routing impossible).
-            route: which sub-decoders train on each agent: ``all`` (every bank horizon, so each one
-                learns every agent: Table 1's fixed rows need this), ``label`` (its label's) or ``apm``
-                (the APM's choice, as at inference).
-            lambda_kl: weight of the KL term. temperature: its softmax temperature.
-            apm_weight: weight of ``L_APM`` (0 keeps a pre-trained APM out of the objective).
-            captured: the tap of an :meth:`observe` block whose forward already ran (the mixin's case);
-                by default the backbone is run up to its decoder here.
-
-        Returns:
-            ``{"reg", "cls", "dd", "kl", "apm", "total"}`` with ``dd = reg + cls`` (agent-weighted over
-            the sub-decoders run) and ``total = dd + lambda_kl * kl + apm_weight * apm``.
+            captured: the recording of an :meth:`observe` block whose forward already ran (the mixin's
+                case); by default the backbone is run up to its decoder here.
         """
-        if route not in ROUTES:
-            raise ValueError(f"route: expected one of {ROUTES}, got {route!r}")
-        latent, call = captured.captured() if captured is not None else self.adapted.tap.encode(batch)
-        n = latent.shape[0]
-        if labels is not None and labels.shape != (n,):
-            raise ValueError(f"labels: expected [{n}] label horizons, got shape {tuple(labels.shape)}")
-        if route == "label" and labels is None:
-            raise ValueError("labels: route 'label' needs label horizons")
-        everyone = torch.arange(n, device=latent.device)
-        if route == "all":
-            groups = [self.bank.run(f, call, everyone) for f in self.bank.horizons]
-        else:
-            wanted = self.apm.predict(latent) if route == "apm" else labels
-            wanted = torch.where(wanted > 0, wanted, self.bank.horizons[-1])
-            groups = self.bank(wanted, call, self.adapted.select)
-        reg = cls = latent.new_zeros(())
-        for group in groups:
-            terms = self.adapted.loss(batch, group.output, group.index, group.horizon)
-            share = len(group.index) / sum(len(g.index) for g in groups)
-            reg, cls = reg + share * terms["reg"], cls + share * terms["cls"]
-        kl = self._kl(call, groups, labels, temperature) if labels is not None and lambda_kl else latent.new_zeros(())
-        apm = self.apm.loss(self.apm(latent), labels)["total"] if apm_weight and labels is not None \
-            else latent.new_zeros(())
-        total = reg + cls + lambda_kl * kl + apm_weight * apm
-        return {"reg": reg, "cls": cls, "dd": reg + cls, "kl": kl, "apm": apm, "total": total}
-
-    def _features(self, group: RoutedGroup, rows: Tensor) -> Tensor:
-        """Hidden features of the group's agents at positions ``rows`` of its index, agents first."""
-        dim = self.spec.feature_agent_dim
-        return group.features.index_select(dim, rows).movedim(dim, 0)
-
-    def _kl(self, call: DecoderCall, groups: Sequence[RoutedGroup], labels: Tensor, temperature: float) -> Tensor:
-        """KL from each agent's best-scored (label) horizon's features to those of the horizon it ran at."""
-        best = torch.where(labels > 0, self.bank.route(labels.clamp(min=1)), -1)
-        ran = {g.horizon: g for g in groups if len(g.index) == len(labels)}  # groups that saw every agent
-        total, count = labels.new_zeros((), dtype=torch.float32), 0
-        for group in groups:
-            teacher_h = best[group.index]
-            for f in torch.unique(teacher_h).tolist():
-                if f < 0 or f == group.horizon:
-                    continue
-                rows = torch.nonzero(teacher_h == f).squeeze(1)
-                agents = group.index[rows]
-                if f in ran:
-                    teacher = self._features(ran[f], agents)
-                else:
-                    with torch.no_grad():
-                        teacher = self._features(self.bank.run(f, self.adapted.select(call, agents), agents),
-                                                 torch.arange(len(agents), device=agents.device))
-                student = self._features(group, rows)
-                total = total + kl_distillation(student, teacher, temperature) * len(rows)
-                count += len(rows)
-        return total / max(count, 1)
+        latent, call = self.backbone.captured(captured) if captured is not None else self.backbone.encode(batch)
+        return fsn_losses(self, batch, labels, latent, call, **options)
 
 
 class FSNModel(nn.Module):
-    """A backbone with FSN attached: ``fsn(batch, horizon=None)`` -> :class:`FSNOutput`."""
+    """A backbone with FSN attached.
+
+    ``fsn(batch, horizon=None)`` -> :class:`FSNOutput`; ``fsn(batch, labels=labels, mode="loss", **options)``
+    -> the training terms of :meth:`FlexiSteps.losses`. Training through ``forward`` is what lets a
+    ``DistributedDataParallel`` wrapper of this module all-reduce FSN's gradients.
+    """
 
     def __init__(self, backbone: nn.Module, flexisteps: FlexiSteps) -> None:
         super().__init__()
         self.backbone = backbone
         self.fsn = flexisteps
 
-    def forward(self, batch: Any, horizon: int | Tensor | None = None) -> FSNOutput:
-        return self.fsn(batch, horizon)
+    def forward(self, batch: Any, horizon: int | Tensor | None = None, *, labels: Tensor | None = None,
+                mode: str = "predict", **loss_options) -> FSNOutput | dict[str, Tensor]:
+        if mode == "predict":
+            return self.fsn(batch, horizon)
+        if mode == "loss":
+            return self.fsn.losses(batch, labels, **loss_options)
+        raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
 
     def losses(self, batch: Any, labels: Tensor | None, **options) -> dict[str, Tensor]:
-        """See :meth:`FlexiSteps.losses`."""
-        return self.fsn.losses(batch, labels, **options)
+        """``self(batch, labels=labels, mode="loss", **options)``."""
+        return self(batch, labels=labels, mode="loss", **options)
+
+    def remove(self) -> None:
+        """Take FSN's hooks off the backbone (:meth:`FlexiSteps.remove`)."""
+        self.fsn.remove()
 
 
 def retrofit(model: nn.Module, adapter: str | Any, horizons: Iterable[int] = range(5, 31),

@@ -1,67 +1,131 @@
 """Conformance checks for adapter authors: ``check_adapter(adapter, model, batch)``.
 
-Run it in your adapter's tests on one real batch; each failed check says which hook broke its contract.
+Run it in your adapter's tests on one real batch; a failed check raises :class:`AdapterCheckError`
+naming the hook that broke its contract and what it returned. The checks are plain ``if``s, so they
+hold under ``python -O``; the model leaves with the training mode it came with and without FSN's hooks.
 """
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from typing import Any
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
+from fsn_plugin.backbone import BackboneView
 from fsn_plugin.plugins import AdapterManager
-from fsn_plugin.retrofit import Adapted
-from fsn_plugin.types import AdapterSpec, Prediction, Target
+from fsn_plugin.types import Prediction, Target
 
 
-def _close(a, b) -> bool:
-    if isinstance(a, torch.Tensor):
-        return a.shape == b.shape and torch.allclose(a, b, atol=1e-5, rtol=1e-5)
-    return type(a) is type(b) and len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+class AdapterCheckError(Exception):
+    """An adapter hook that does not keep its contract; ``hook`` names it."""
+
+    def __init__(self, hook: str, message: str) -> None:
+        super().__init__(f"{hook}: {message}")
+        self.hook = hook
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, Tensor):
+        return f"Tensor{tuple(value.shape)} {value.dtype}"
+    if isinstance(value, Mapping):
+        return "{" + ", ".join(f"{k!r}: {_describe(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, (tuple, list)):
+        return type(value).__name__ + "(" + ", ".join(_describe(v) for v in value) + ")"
+    return type(value).__name__
+
+
+def _close(a: Any, b: Any, atol: float = 1e-5) -> bool:
+    """Same structure, tensors equal to ``atol``; other leaves (strings, numbers, None) equal."""
+    if isinstance(a, Tensor) or isinstance(b, Tensor):
+        return (isinstance(a, Tensor) and isinstance(b, Tensor) and a.shape == b.shape
+                and torch.allclose(a.float(), b.float(), atol=atol, rtol=atol, equal_nan=True))
+    if isinstance(a, Mapping) or isinstance(b, Mapping):
+        return (isinstance(a, Mapping) and isinstance(b, Mapping) and a.keys() == b.keys()
+                and all(_close(a[k], b[k], atol) for k in a))
+    if isinstance(a, (tuple, list)) or isinstance(b, (tuple, list)):
+        return (type(a) is type(b) and len(a) == len(b) and all(_close(x, y, atol) for x, y in zip(a, b)))
+    return a == b
+
+
+def _require(ok: bool, hook: str, message: str) -> None:
+    if not ok:
+        raise AdapterCheckError(hook, message)
+
+
+def _shape(value: Any) -> Any:
+    return tuple(value.shape) if isinstance(value, Tensor) else _describe(value)
 
 
 def check_adapter(adapter: str | Any, model: nn.Module, batch: Any) -> None:
-    """Assert that ``adapter`` serves ``model`` on ``batch`` as the hook specifications say.
+    """Check that ``adapter`` serves ``model`` on ``batch`` as the hook specifications say.
 
-    ``model`` is put in eval mode (dropout off) for the comparisons. Raises AssertionError naming the
-    hook at fault.
+    The comparisons run in eval mode (dropout off); the model's mode and hooks are restored whatever
+    happens. Raises :class:`AdapterCheckError` naming the hook at fault.
     """
-    model.eval()
-    adapted = Adapted(model, adapter if isinstance(adapter, AdapterManager) else AdapterManager(adapter))
-    spec = adapted.spec
-    assert isinstance(spec, AdapterSpec), "fsn_spec: must return an AdapterSpec"
-    with torch.no_grad():
+    was_training = model.training
+    view = BackboneView(model, adapter if isinstance(adapter, AdapterManager) else AdapterManager(adapter))
+    try:
+        model.eval()
+        with torch.no_grad():
+            _check_inference(view, batch)
+        _check_loss(view, batch)
+    finally:
+        view.remove()
+        model.train(was_training)
+
+
+def _check_inference(view: BackboneView, batch: Any) -> None:
+    spec, model = view.spec, view.model
+    with view.observe() as recording:  # the whole forward: a repeated decoder call is refused here
         own = model(copy.copy(batch))
-        output, index = adapted.own_output(batch)
-        latent, call = adapted.tap.captured()
-        assert _close(own, output), "fsn_spec.decoder_path: re-running the captured decoder call must " \
-                                    "reproduce the model's own output"
-        n = len(index)
-        assert latent.shape == (n, spec.latent_dim), f"fsn_spec.latent_path: latent must be [N, D=" \
-                                                     f"{spec.latent_dim}], got {tuple(latent.shape)}"
-        target = adapted.targets(batch)
-        assert isinstance(target, Target) and target.future.shape == (n, spec.future_steps, 2), \
-            f"fsn_targets: future must be [N={n}, F={spec.future_steps}, 2]"
-        assert target.valid.shape == (n, spec.future_steps) and target.valid.dtype == torch.bool, "fsn_targets: valid"
-        assert target.eval_mask.shape == (n,) and target.scene.shape == (n,), "fsn_targets: eval_mask / scene"
-        pred = adapted.prediction(batch, output, index)
-        assert isinstance(pred, Prediction) and pred.traj.shape == (n, spec.num_modes, spec.future_steps, 2), \
-            f"fsn_prediction: traj must be [N, K={spec.num_modes}, F, 2], got {tuple(pred.traj.shape)}"
-        assert pred.logits.shape == (n, spec.num_modes), "fsn_prediction: logits must be [N, K]"
-        some = torch.arange(0, n, 2, device=latent.device)
-        part = adapted.prediction(batch, adapted.tap.decoder(*adapted.select(call, some).args,
-                                                              **adapted.select(call, some).kwargs), some)
-        assert torch.allclose(part.traj, pred.traj[some], atol=1e-4), \
-            "fsn_select_agents: the decoder on a selection must give those agents' rows of the full output"
-        short = max(1, spec.future_steps // 3)
-        decoder = adapted.build_decoder(short).to(latent.device).eval()
-        shorter = adapted.prediction(batch, decoder(*call.args, **call.kwargs), index)
-        assert shorter.traj.shape == (n, spec.num_modes, short, 2), \
-            f"fsn_build_decoder: a decoder for {short} steps must predict {short} steps"
+    latent, call = view.captured(recording)
+    output = view.decoder(*call.args, **call.kwargs)
+    _require(_close(own, output), "fsn_spec.decoder_path",
+             f"re-running the captured call of {spec.decoder_path!r} must reproduce the model's own output "
+             f"(the model returned {_describe(own)}, the decoder {_describe(output)})")
+    _require(isinstance(latent, Tensor) and latent.dim() == 2 and latent.shape[1] == spec.latent_dim,
+             "fsn_spec.latent_path", f"{spec.latent_path!r} must output the latent [N, D={spec.latent_dim}], "
+             f"got {_describe(latent)}")
+    n = latent.shape[0]
+    index = torch.arange(n, device=latent.device)
+    target = view.targets(batch)
+    _require(isinstance(target, Target), "fsn_targets", f"must return a Target, got {_describe(target)}")
+    _require(tuple(target.future.shape) == (n, spec.future_steps, 2), "fsn_targets",
+             f"future must be [N={n}, F={spec.future_steps}, 2], got {_shape(target.future)}")
+    _require(tuple(target.valid.shape) == (n, spec.future_steps) and target.valid.dtype == torch.bool,
+             "fsn_targets", f"valid must be bool [N={n}, F={spec.future_steps}], got {_describe(target.valid)}")
+    _require(tuple(target.eval_mask.shape) == (n,) and tuple(target.scene.shape) == (n,), "fsn_targets",
+             f"eval_mask and scene must be [N={n}], got {_shape(target.eval_mask)} and {_shape(target.scene)}")
+    pred = view.prediction(batch, output, index)
+    _require(isinstance(pred, Prediction), "fsn_prediction", f"must return a Prediction, got {_describe(pred)}")
+    _require(tuple(pred.traj.shape) == (n, spec.num_modes, spec.future_steps, 2), "fsn_prediction",
+             f"traj must be [N={n}, K={spec.num_modes}, F={spec.future_steps}, 2], got {_shape(pred.traj)}")
+    _require(tuple(pred.logits.shape) == (n, spec.num_modes), "fsn_prediction",
+             f"logits must be [N={n}, K={spec.num_modes}], got {_shape(pred.logits)}")
+    some = torch.arange(0, n, 2, device=latent.device)
+    part_call = view.select(call, some)
+    part = view.prediction(batch, view.decoder(*part_call.args, **part_call.kwargs), some)
+    _require(_close(part.traj, pred.traj[some], atol=1e-4), "fsn_select_agents",
+             "the decoder on a selection of agents must give those agents' rows of the full output "
+             "(is the decoder agent-separable?)")
+    short = max(1, spec.future_steps // 3)
+    decoder = view.build_decoder(short).to(latent.device).eval()
+    shorter = view.prediction(batch, decoder(*call.args, **call.kwargs), index)
+    _require(tuple(shorter.traj.shape) == (n, spec.num_modes, short, 2), "fsn_build_decoder",
+             f"a decoder built for {short} steps must predict {short} steps, got {_shape(shorter.traj)}")
+    try:
         decoder.get_submodule(spec.feature_path)
-    terms = adapted.loss(batch, *adapted.own_output(batch), spec.future_steps)
-    assert set(terms) >= {"reg", "cls"}, "fsn_loss: must return {'reg', 'cls'}"
+    except AttributeError:
+        raise AdapterCheckError("fsn_spec.feature_path", f"the built decoder has no submodule "
+                                f"{spec.feature_path!r}") from None
+
+
+def _check_loss(view: BackboneView, batch: Any) -> None:
+    terms = view.loss(batch, *view.backbone_output(batch), view.spec.future_steps)
+    _require(isinstance(terms, Mapping) and {"reg", "cls"} <= set(terms), "fsn_loss",
+             f"must return {{'reg', 'cls'}}, got {_describe(terms)}")
     total = terms["reg"] + terms["cls"]
-    assert total.dim() == 0 and torch.isfinite(total) and total.requires_grad, "fsn_loss: a finite scalar with grad"
-    adapted.tap.remove()
+    _require(isinstance(total, Tensor) and total.dim() == 0 and bool(torch.isfinite(total)) and total.requires_grad,
+             "fsn_loss", f"reg + cls must be a finite scalar with grad, got {_describe(total)} = {total}")

@@ -40,8 +40,13 @@ class FSNTrainingMixin:
 
     def attach_fsn(self, adapter: str | Any, horizons: Iterable[int], bank_horizons: Iterable[int] | None = None,
                    apm_hidden: int | None = None, **loss_options) -> FlexiSteps:
-        """Create the FSN parts for ``self`` (a submodule ``fsn``); ``loss_options`` go to ``losses()``."""
+        """Create the FSN parts for ``self`` (a submodule ``fsn``); ``loss_options`` go to ``losses()``.
+
+        Without ``apm_weight`` the APM (trained beforehand on the labels, as in the paper) is frozen, so
+        that every trainable parameter gets a gradient (DDP requires it).
+        """
         self.fsn = FlexiSteps(self, adapter, horizons, bank_horizons, apm_hidden)
+        self.fsn.apm.requires_grad_(bool(loss_options.get("apm_weight")))
         self.fsn_loss_options = loss_options
         return self.fsn
 

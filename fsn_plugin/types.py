@@ -23,6 +23,9 @@ class AdapterSpec:
         future_steps: F, the longest horizon the backbone predicts.
         num_modes: K, trajectories per agent.
         feature_agent_dim: the agent dimension of the hidden feature (HiVT's is [K, N, D]: 1).
+        repeated_calls: what it means when the latent module or the decoder runs more than once in
+            one forward: ``error`` (the default: the capture refuses it), ``first`` or ``last`` (FSN
+            reads that call).
     """
 
     latent_path: str
@@ -32,6 +35,7 @@ class AdapterSpec:
     future_steps: int
     num_modes: int
     feature_agent_dim: int = 0
+    repeated_calls: str = "error"
 
 
 class DecoderCall(NamedTuple):

@@ -23,14 +23,14 @@ def test_retrofit_leaves_the_models_own_outputs_unchanged(example_model, example
     fsn(example_batch)
     after = example_model(example_batch)
     assert all(torch.equal(a, b) for a, b in zip(before, after))
-    assert fsn.backbone is example_model and fsn.fsn.adapted.tap.mode is None
+    assert fsn.backbone is example_model
 
 
 def test_warm_started_bank_reproduces_the_backbone(example_model, example_batch):
     example_model.eval()
     fsn = retrofit(example_model, "example", HORIZONS).eval()
     fsn.fsn.warm_start_bank()
-    own = fsn.fsn.adapted.own_prediction(example_batch)
+    own = fsn.fsn.backbone.backbone_prediction(example_batch)
     for h in HORIZONS:
         out = fsn(example_batch, horizon=h)
         assert torch.allclose(out.prediction.traj[:, :, :h], own.traj[:, :, :h], atol=1e-5)

@@ -8,6 +8,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from fsn_plugin import capture
+from fsn_plugin.capture import Recording
 from fsn_plugin.horizons import round_up
 from fsn_plugin.types import DecoderCall
 
@@ -47,13 +49,13 @@ class DynamicDecoderBank(nn.Module):
         self.horizons = tuple(sorted(horizons))
         self.decoders = nn.ModuleDict({str(f): factory(f) for f in self.horizons})
         self.feature_path = feature_path
-        self._captured: Tensor | None = None
         if feature_path:
-            for decoder in self.decoders.values():
-                decoder.get_submodule(feature_path).register_forward_hook(self._capture)
-
-    def _capture(self, module: nn.Module, args: tuple, output: Tensor) -> None:
-        self._captured = output
+            for f, decoder in self.decoders.items():
+                try:
+                    capture.install(decoder.get_submodule(feature_path))
+                except AttributeError:
+                    raise ValueError(f"fsn_spec.feature_path: the sub-decoder for {f} steps has no submodule "
+                                     f"{feature_path!r}") from None
 
     def route(self, horizon: Tensor) -> Tensor:
         """[N] requested horizons -> [N] bank horizons (rounded up); errors outside 1..max."""
@@ -61,9 +63,13 @@ class DynamicDecoderBank(nn.Module):
 
     def run(self, horizon: int, call: DecoderCall, index: Tensor) -> RoutedGroup:
         """Run the sub-decoder of bank entry ``horizon`` on ``call``, whose agents are ``index`` [n]."""
-        self._captured = None
-        output = self.decoders[str(horizon)](*call.args, **call.kwargs)
-        return RoutedGroup(horizon, index, output, self._captured)
+        decoder = self.decoders[str(horizon)]
+        if not self.feature_path:
+            return RoutedGroup(horizon, index, decoder(*call.args, **call.kwargs), None)
+        recording = Recording({"features": decoder.get_submodule(self.feature_path)}, owner="fsn_spec.feature_path")
+        with recording.active():
+            output = decoder(*call.args, **call.kwargs)
+        return RoutedGroup(horizon, index, output, recording["features"])
 
     def forward(self, horizon: Tensor, call: DecoderCall,
                 select: Callable[[DecoderCall, Tensor], DecoderCall]) -> list[RoutedGroup]:

@@ -33,7 +33,8 @@ from fsn_plugin.nn import APMHead
 from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager
 from fsn_plugin.protocol.manifest import Manifest
 from fsn_plugin.protocol.training import fit, load_trained, stage_seed
-from fsn_plugin.retrofit import Adapted, FlexiSteps
+from fsn_plugin.backbone import BackboneView
+from fsn_plugin.retrofit import FlexiSteps, FSNModel
 from fsn_plugin.score.scores import horizon_labels, horizon_scores
 from fsn_plugin.types import move_batch
 
@@ -161,35 +162,33 @@ class Protocol:
         self.train = SampleSet(SceneCache(cache / "train"), transform, data["in_memory"], not self.quiet)
         self.val = SampleSet(SceneCache(cache / "val"), transform, data["in_memory"], not self.quiet)
 
-    def stage_backbone(self, name: str, horizon: int) -> Adapted:
+    def stage_backbone(self, name: str, horizon: int) -> BackboneView:
         """The backbone trained at ``horizon`` with its own loss: the IR model or one IT model."""
         torch.manual_seed(stage_seed(self.seed, name))
-        adapted = Adapted(self.manager.hook.fsn_build_model(options=self.options, horizon=horizon).to(self.device),
-                          self.manager)
+        view = BackboneView(self.manager.hook.fsn_build_model(options=self.options, horizon=horizon).to(self.device),
+                            self.manager)
         train = self.cfg["train"]
 
         def step(item):
-            batch = move_batch(item[0], self.device)
-            terms = adapted.loss(batch, *adapted.own_output(batch), horizon)
-            return {"total": terms["reg"] + terms["cls"], **terms}
+            return view.training_loss(move_batch(item[0], self.device), horizon)
 
-        self._fit(name, [adapted.model], step,
+        self._fit(name, [view.model], step,
                   lambda e: self._loader(self.train, train["batch_size"], stage_seed(self.seed, name, e)),
                   train["epochs"], train["lr"], train["grad_clip"])
-        return adapted
+        return view
 
     def _batches(self, samples: SampleSet):
         """Evaluation batches of ``samples`` in order, on the device: ``(batch, sample indices)``."""
         for batch, _, index in self._loader(samples, self.cfg["eval"]["batch_size"]):
             yield move_batch(batch, self.device), index
 
-    def _label_sources(self, it: dict[int, Adapted], ir: Adapted) -> dict[int, Adapted]:
+    def _label_sources(self, it: dict[int, BackboneView], ir: BackboneView) -> dict[int, BackboneView]:
         """The backbone whose prediction, cut to f, is scored at each label horizon f."""
         if self.cfg["labels"]["source"] == "ir":
             return {f: ir for f in self.cfg["horizons"]["labels"]}
         return {f: it[int(round_up(torch.tensor([f]), sorted(it))[0])] for f in self.cfg["horizons"]["labels"]}
 
-    def stage_labels(self, it: dict[int, Adapted], ir: Adapted) -> dict[str, dict[str, Labels]]:
+    def stage_labels(self, it: dict[int, BackboneView], ir: BackboneView) -> dict[str, dict[str, Labels]]:
         """``labels[score][split]``: every agent's best horizon (Eq. 8) for each score of the ablation.
 
         With ``labels.source: it`` the prediction at horizon f comes from the IT model of the smallest IT
@@ -208,7 +207,7 @@ class Protocol:
                 per_score = {score: [None] * len(samples) for score in scores}
                 for batch, index in self._batches(samples):
                     target = ir.targets(batch)
-                    runs = {id(a): a.own_prediction(batch) for a in sources.values()}
+                    runs = {id(a): a.backbone_prediction(batch) for a in sources.values()}
                     pred = {f: runs[id(a)] for f, a in sources.items()}
                     traj = pred[horizons[0]].traj if cfg["source"] == "ir" else {f: p.traj for f, p in pred.items()}
                     sizes = torch.bincount(target.scene.cpu(), minlength=len(index)).tolist()
@@ -231,50 +230,55 @@ class Protocol:
         return {score: {split: list(saved[f"{score}/{split}"].split(saved[f"sizes/{split}"].tolist()))
                         for split in ("train", "val")} for score in scores}
 
-    def _flexisteps(self, ir: Adapted) -> tuple[torch.nn.Module, FlexiSteps]:
-        """A fresh FSN model: a copy of the IR backbone with an APM and a warm-started bank attached."""
+    def _flexisteps(self, ir: BackboneView) -> FSNModel:
+        """A fresh FSN model: a copy of the IR backbone with an APM and a warm-started bank attached.
+
+        The copy's own decoder is frozen: the bank replaces it, so it would get no gradient.
+        """
         model = copy.deepcopy(ir.model)
         fsn = FlexiSteps(model, self.manager.adapter, self.cfg["horizons"]["labels"], self.cfg["horizons"]["bank"],
                          apm_hidden=self.cfg["apm"]["hidden"]).to(self.device)
         fsn.warm_start_bank()
-        return model, fsn
+        fsn.backbone.decoder.requires_grad_(False)
+        return FSNModel(model, fsn)
 
-    def stage_apm(self, name: str, adapted: Adapted, apm: APMHead, labels: Labels) -> None:
-        """Train ``apm`` on the frozen latents of ``adapted``'s encoder over the train split (Eqs. 11-14)."""
+    def stage_apm(self, name: str, view: BackboneView, apm: APMHead, labels: Labels) -> None:
+        """Train ``apm`` on the frozen latents of ``view``'s encoder over the train split (Eqs. 11-14)."""
         cfg = self.cfg["apm"]
         dataset = None
 
         def batches(epoch):
             nonlocal dataset
             if dataset is None:  # encoded only when this stage trains, once per encoder
-                dataset = torch.utils.data.TensorDataset(self._train_latents(adapted), torch.cat(labels).to(self.device))
+                dataset = torch.utils.data.TensorDataset(self._train_latents(view), torch.cat(labels).to(self.device))
             generator = torch.Generator().manual_seed(stage_seed(self.seed, name, epoch))
             return DataLoader(dataset, batch_size=cfg["batch_size"], shuffle=True, generator=generator)
 
         self._fit(name, [apm], lambda b: apm.loss(apm(b[0]), b[1]), batches, cfg["epochs"], cfg["lr"], None)
 
     @torch.no_grad()
-    def _train_latents(self, adapted: Adapted) -> torch.Tensor:
-        """[N_train, D] latents of every train agent under ``adapted``'s (frozen, eval-mode) encoder."""
-        key = id(adapted.model)
+    def _train_latents(self, view: BackboneView) -> torch.Tensor:
+        """[N_train, D] latents of every train agent under ``view``'s (frozen, eval-mode) encoder."""
+        key = id(view.model)
         if key not in self._latents:
-            adapted.model.eval()
-            self._latents[key] = torch.cat([adapted.tap.encode(batch)[0] for batch, _ in self._batches(self.train)])
+            view.model.eval()
+            self._latents[key] = torch.cat([view.encode(batch)[0] for batch, _ in self._batches(self.train)])
         return self._latents[key]
 
-    def stage_fsn(self, name: str, ir: Adapted, pretrained_apm: APMHead, labels: Labels,
+    def stage_fsn(self, name: str, ir: BackboneView, pretrained_apm: APMHead, labels: Labels,
                   lambda_kl: float) -> FlexiSteps:
         """FSN trained from the IR model: encoder and bank with the backbone's loss and ``lambda_kl`` KL."""
         cfg, train = self.cfg["fsn"], self.cfg["train"]
         torch.manual_seed(stage_seed(self.seed, name))
-        model, fsn = self._flexisteps(ir)
+        fsn_model = self._flexisteps(ir)
+        model, fsn = fsn_model.backbone, fsn_model.fsn
         fsn.apm.load_state_dict(pretrained_apm.state_dict())
         fsn.apm.requires_grad_(False)  # pre-trained; it only routes agents when fsn.route is "apm"
 
         def step(item):
             batch, batch_labels, _ = item
-            return fsn.losses(move_batch(batch, self.device), batch_labels.to(self.device), route=cfg["route"],
-                              lambda_kl=lambda_kl, temperature=cfg["temperature"])
+            return fsn_model(move_batch(batch, self.device), labels=batch_labels.to(self.device), mode="loss",
+                             route=cfg["route"], lambda_kl=lambda_kl, temperature=cfg["temperature"])
 
         self._fit(name, [model, fsn], step,
                   lambda e: self._loader(self.train, train["batch_size"], stage_seed(self.seed, name, e), labels),
@@ -285,7 +289,7 @@ class Protocol:
     # ------------------------------------------------------------------ evaluation
 
     @torch.no_grad()
-    def evaluate(self, it: dict[int, Adapted], ir: Adapted, variants: dict[str, dict],
+    def evaluate(self, it: dict[int, BackboneView], ir: BackboneView, variants: dict[str, dict],
                  labels: dict[str, dict[str, Labels]]) -> dict:
         """Val metrics of every method; see :mod:`fsn_plugin.protocol.report` for the layout."""
         table, threshold = self.cfg["horizons"]["table"], self.cfg["eval"]["miss_threshold_m"]
@@ -299,7 +303,7 @@ class Protocol:
         figures = []
         for batch, index in self._batches(self.val):
             target = ir.targets(batch)
-            own = {f: it[f].own_prediction(batch) for f in sorted(set(it_of.values()) | {self.F})}  # it[F] is IR
+            own = {f: it[f].backbone_prediction(batch) for f in sorted(set(it_of.values()) | {self.F})}  # it[F] is IR
             cv = constant_velocity(target.history, target.history_valid, self.F) if target.history is not None else None
             for h in table:
                 for method, pred in (("IR", own[self.F]), ("IT", own[it_of[h]])):
@@ -308,7 +312,7 @@ class Protocol:
                     rows["CV"][h].update(cv, target.future, target.valid, None, target.eval_mask)
             for name, variant in variants.items():
                 fsn = variant["fsn"]
-                latent, call = fsn.adapted.tap.encode(batch)
+                latent, call = fsn.backbone.encode(batch)
                 for h in table:
                     out = fsn.decode(batch, latent, call, h)
                     pred = out.prediction
@@ -377,7 +381,7 @@ class Protocol:
                 trained = self.stage_fsn(train_name, ir, pretrained[score], labels[score]["train"],
                                          self.cfg["fsn"]["lambda_kl"] if kl else 0.0)
             apm = copy.deepcopy(pretrained[score])
-            self.stage_apm(f"apm_{variant_name(score, kl)}", trained.adapted, apm, labels[score]["train"])
+            self.stage_apm(f"apm_{variant_name(score, kl)}", trained.backbone, apm, labels[score]["train"])
             variants[variant_name(score, kl)] = {"fsn": trained, "train_name": train_name, "score": score, "kl": kl,
                                                  "apms": {f"{variant_name(score, kl)}:{score}": apm}}
         path = self.run_dir / "results.json"

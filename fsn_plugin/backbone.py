@@ -1,0 +1,127 @@
+"""A backbone seen through its adapter: the capture of its latent and decoder call, and the adapter hooks.
+
+The protocol runs the IT and IR baselines through a :class:`BackboneView`, and
+:class:`~fsn_plugin.retrofit.FlexiSteps` its bank.
+"""
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from fsn_plugin import capture
+from fsn_plugin.capture import Recording, StopForward
+from fsn_plugin.plugins import AdapterManager, PluginError
+from fsn_plugin.types import AdapterSpec, DecoderCall, Prediction, Target
+
+
+def submodule(model: nn.Module, path: str, field: str) -> nn.Module:
+    """``model.get_submodule(path)``, with an error naming the adapter's ``fsn_spec`` field."""
+    try:
+        return model.get_submodule(path)
+    except AttributeError:
+        raise PluginError(f"fsn_spec.{field}: {type(model).__name__} has no submodule {path!r}") from None
+
+
+class BackboneView:
+    """A backbone, its adapter's hooks bound to it, and per-call capture of its latent and decoder call.
+
+    Args:
+        model: the backbone (left unchanged but for two idle forward hooks; :meth:`remove` takes them).
+        adapter: an adapter name, object or :class:`~fsn_plugin.plugins.AdapterManager`.
+    """
+
+    def __init__(self, model: nn.Module, adapter: str | Any | AdapterManager) -> None:
+        self.model = model
+        self.manager = adapter if isinstance(adapter, AdapterManager) else AdapterManager(adapter)
+        self.spec: AdapterSpec = self.manager.hook.fsn_spec(model=model)
+        if not isinstance(self.spec, AdapterSpec):
+            raise PluginError(f"fsn_spec: must return an AdapterSpec, got {type(self.spec).__name__}")
+        self.latent_module = submodule(model, self.spec.latent_path, "latent_path")
+        self.decoder = submodule(model, self.spec.decoder_path, "decoder_path")
+        self.attached = False
+        self.attach()
+
+    def attach(self) -> None:
+        """Install the capture hooks (done on construction; again after :meth:`remove`)."""
+        if not self.attached:
+            capture.install(self.latent_module)
+            capture.install(self.decoder)
+            self.attached = True
+
+    def remove(self) -> None:
+        """Detach the capture hooks from the backbone (no-op if already removed)."""
+        if self.attached:
+            capture.uninstall(self.latent_module)
+            capture.uninstall(self.decoder)
+            self.attached = False
+
+    def recording(self, stop: bool) -> Recording:
+        """A fresh recording of this backbone's latent and decoder call (``stop``: end at the decoder)."""
+        if not self.attached:
+            raise PluginError("the FSN hooks were removed from this backbone (call attach() first)")
+        return Recording({"latent": self.latent_module}, {"decoder": self.decoder},
+                         stop_at="decoder" if stop and self.spec.repeated_calls != "last" else None,
+                         repeat=self.spec.repeated_calls)
+
+    def observe(self) -> Any:
+        """Context manager: record the latent and decoder call of the backbone forward run inside it
+        (the forward runs whole; read them with ``captured(recording)``)."""
+        return self.recording(stop=False).active()
+
+    @staticmethod
+    def captured(recording: Recording) -> tuple[Tensor, DecoderCall]:
+        """The latent [N, D] and decoder call a recording holds."""
+        return recording["latent"], recording["decoder"]
+
+    def encode(self, batch: Any) -> tuple[Tensor, DecoderCall]:
+        """Run the backbone up to its decoder; return the latent [N, D] and the decoder call."""
+        recording = self.recording(stop=True)
+        with recording.active():
+            try:
+                self.model(batch if isinstance(batch, Tensor) else copy.copy(batch))  # a forward may edit its batch
+            except StopForward:
+                pass
+        return self.captured(recording)
+
+    def backbone_output(self, batch: Any) -> tuple[Any, Tensor]:
+        """The backbone's own decoder output on ``batch`` and the agents [N] it covers."""
+        latent, call = self.encode(batch)
+        return self.decoder(*call.args, **call.kwargs), torch.arange(latent.shape[0], device=latent.device)
+
+    def training_loss(self, batch: Any, horizon: int, forward: nn.Module | None = None) -> dict[str, Tensor]:
+        """The backbone's own loss ``{"reg", "cls", "total"}`` on ``batch``, through its forward.
+
+        Args:
+            forward: what to call instead of the backbone (its DDP wrapper, say: gradients are then
+                all-reduced); it must run this backbone.
+        """
+        with self.observe() as recording:
+            output = (forward or self.model)(batch if isinstance(batch, Tensor) else copy.copy(batch))
+        latent, _ = self.captured(recording)
+        terms = self.loss(batch, output, torch.arange(latent.shape[0], device=latent.device), horizon)
+        return {**terms, "total": terms["reg"] + terms["cls"]}
+
+    def backbone_prediction(self, batch: Any) -> Prediction:
+        """The backbone's own prediction of every agent (the IT / IR baselines)."""
+        return self.prediction(batch, *self.backbone_output(batch))
+
+    # ---------------------------------------------------------------- the adapter's hooks, bound
+
+    def prediction(self, batch: Any, output: Any, index: Tensor) -> Prediction:
+        return self.manager.hook.fsn_prediction(model=self.model, batch=batch, output=output, index=index)
+
+    def loss(self, batch: Any, output: Any, index: Tensor, horizon: int) -> dict[str, Tensor]:
+        return self.manager.hook.fsn_loss(model=self.model, batch=batch, output=output, index=index,
+                                          horizon=horizon)
+
+    def select(self, call: DecoderCall, index: Tensor) -> DecoderCall:
+        return self.manager.hook.fsn_select_agents(model=self.model, call=call, index=index)
+
+    def targets(self, batch: Any) -> Target:
+        return self.manager.hook.fsn_targets(model=self.model, batch=batch)
+
+    def build_decoder(self, horizon: int) -> nn.Module:
+        return self.manager.hook.fsn_build_decoder(model=self.model, horizon=horizon)
