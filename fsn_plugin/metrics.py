@@ -29,6 +29,8 @@ def _check(pred: Tensor, gt: Tensor, gt_valid: Tensor | None, horizons: Sequence
         gt_valid = torch.ones(gt.shape[:2], dtype=torch.bool, device=gt.device)
     if gt_valid.shape != gt.shape[:2]:
         raise ValueError(f"gt_valid: expected {tuple(gt.shape[:2])}, got {tuple(gt_valid.shape)}")
+    if (torch.isnan(gt).any(-1) & gt_valid).any():
+        raise ValueError("gt: NaN coordinates at valid steps (mark them invalid in gt_valid)")
     longest = min(pred.shape[2], gt.shape[1])
     for h in horizons:
         if not 1 <= h <= longest:
@@ -43,8 +45,8 @@ def _errors(pred: Tensor, gt: Tensor, gt_valid: Tensor, horizons: Sequence[int])
     pred, gt = pred.detach(), gt.detach()
     err = (pred[:, :, :steps].double() - gt[:, None, :steps].double()).norm(dim=-1)  # [N, K, T]
     valid = gt_valid[:, :steps]
-    reaches = torch.isfinite(err).all(1)  # [N, T]: every mode predicted this step
-    err = err.nan_to_num(0.0)
+    reaches = torch.isfinite(pred[:, :, :steps]).all(-1).all(1)  # [N, T]: every mode predicted this step
+    err = err.masked_fill(~valid[:, None], 0.0).nan_to_num(0.0)  # gt may hold NaN where it is invalid
     total = (err * valid[:, None]).cumsum(-1)[..., ends]
     count = valid.cumsum(-1)[:, ends]
     ade = total / count.clamp(min=1)[:, None]

@@ -37,6 +37,20 @@ def test_matches_brute_force_with_unequal_lengths(backend):
     assert torch.allclose(frechet_distance(x, y, backend=backend), expected, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("backend", ["auto", "torch"])
+@pytest.mark.parametrize("dims", [1, 2, 3])
+def test_any_point_dimension_matches_brute_force(backend, dims):
+    g = torch.Generator().manual_seed(10 + dims)
+    x, y = walks(g, 37, 9, dims), walks(g, 37, 6, dims)  # 37 pairs: a partial last chunk of lanes
+    expected = torch.tensor([brute_force(a.numpy(), b.numpy()) for a, b in zip(x, y)], dtype=torch.float64)
+    assert torch.allclose(frechet_distance(x, y, backend=backend), expected, rtol=0, atol=1e-12)
+    x2, y2 = walks(g, 37, 8, dims), walks(g, 37, 8, dims)
+    prefix = frechet_prefix_distances(x2, y2, backend=backend)
+    for t in (0, 4, 7):
+        expected = [brute_force(a[: t + 1].numpy(), b[: t + 1].numpy()) for a, b in zip(x2, y2)]
+        assert np.allclose(prefix[:, t].numpy(), expected, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_masks_remove_steps(backend):
     g = torch.Generator().manual_seed(1)
@@ -124,3 +138,6 @@ def test_bad_mask_and_backend():
         frechet_distance(x, x, backend="cuda")
     with pytest.raises(ValueError, match="equal step counts"):
         frechet_prefix_distances(x, torch.zeros(3, 6, 2))
+    for dims in (1, 3):  # the numba kernel is planar; auto takes torch for these
+        with pytest.raises(ValueError, match=f"'numba' takes planar curves .* got d = {dims}"):
+            frechet_distance(torch.zeros(3, 5, dims), torch.zeros(3, 5, dims), backend="numba")

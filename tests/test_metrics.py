@@ -78,6 +78,25 @@ def test_bins_exclude_agents_that_stop_early_or_are_not_scored():
     assert out[10]["count"] == 2 and out[20]["count"] == 0 and out[20]["minFDE"] is None
 
 
+def test_nan_at_invalid_ground_truth_steps_never_leaks():
+    # the Scene convention: ground truth NaN where invalid; the agent still counts at later valid horizons
+    g = torch.Generator().manual_seed(5)
+    gt = torch.randn(4, T, 2, generator=g, dtype=torch.float64).cumsum(1)
+    pred = gt.unsqueeze(1) + torch.randn(4, 3, T, 2, generator=g, dtype=torch.float64)
+    valid = torch.ones(4, T, dtype=torch.bool)
+    valid[0, 7] = False
+    valid[1, 15:] = False
+    holes = gt.masked_fill(~valid.unsqueeze(-1), float("nan"))
+    out = displacement_metrics(pred, holes, [5, 10, 20, 30], valid)
+    assert out == displacement_metrics(pred, gt, [5, 10, 20, 30], valid)
+    assert [out[h]["count"] for h in (5, 10, 20, 30)] == [4, 4, 3, 3]
+    joint = joint_metrics(pred, holes, torch.tensor([0, 0, 1, 1]), [10, 30], valid)
+    assert joint == joint_metrics(pred, gt, torch.tensor([0, 0, 1, 1]), [10, 30], valid)
+    adaptive = AdaptiveMetrics()
+    adaptive.update(pred, holes, valid, None, None, torch.tensor([10, 10, 30, 30]))
+    assert adaptive.compute()["count"] == 4 and not math.isnan(adaptive.compute()["minADE"])
+
+
 def test_adaptive_metrics_score_each_agent_at_its_horizon():
     gt = torch.stack([track(1.0), track(2.0)])
     pred = torch.stack([track(1.1), track(2.0) + 1.0]).unsqueeze(1)
@@ -142,3 +161,7 @@ def test_bad_input():
         displacement_metrics(torch.zeros(2, 1, T, 2), gt, [5], torch.ones(2, 5, dtype=torch.bool))
     with pytest.raises(ValueError, match="scene"):
         joint_metrics(torch.zeros(2, 1, T, 2), gt, torch.zeros(3, dtype=torch.long), [5])
+    holes = gt.clone()
+    holes[0, 3] = float("nan")
+    with pytest.raises(ValueError, match="gt: NaN coordinates at valid steps"):
+        displacement_metrics(torch.zeros(2, 1, T, 2), holes, [5])

@@ -67,6 +67,43 @@ def test_missing_ground_truth_is_never_a_label():
     assert horizon_labels(q, HORIZONS).tolist() == [20, -1]
 
 
+def test_a_perfect_prediction_is_labelled_with_the_longest_horizon():
+    # tie rule: among the horizons of minimal score, the longest ("as far as it predicts well")
+    gt = straight().expand(2, 30, 2).clone()
+    pred = gt.unsqueeze(1).clone()
+    pred[1, :, 20:] += 5.0  # agent 1: exact for 20 steps, then off
+    for score in ("frechet", "fde", "ade", "soft_frechet"):
+        q = horizon_scores(pred, gt, HORIZONS, score=score)
+        assert horizon_labels(q, HORIZONS).tolist() == [30, 20], score
+    assert horizon_labels(torch.tensor([[0.3, 0.1, 0.1, 0.2]]), [5, 10, 15, 20]).tolist() == [15]
+
+
+@pytest.mark.parametrize("score", ["frechet", "fde", "ade", "soft_frechet", "fdk"])
+def test_nan_at_invalid_ground_truth_steps_never_leaks(score):
+    # the Scene convention: ground truth is NaN where it is not observed
+    g = torch.Generator().manual_seed(0)
+    gt = torch.randn(3, 30, 2, generator=g, dtype=torch.float64).cumsum(1)
+    pred = gt.unsqueeze(1) + 0.3 * torch.randn(3, 4, 30, 2, generator=g, dtype=torch.float64)
+    mask = torch.ones(3, 30, dtype=torch.bool)
+    mask[0, 11] = False  # one missing step inside horizons 15..30
+    mask[1, 22:] = False  # leaves after 2.2 s
+    holes = gt.masked_fill(~mask.unsqueeze(-1), float("nan"))
+    zeros = gt.masked_fill(~mask.unsqueeze(-1), 0.0)
+    q = horizon_scores(pred, holes, HORIZONS, gt_mask=mask, score=score)
+    assert not torch.isnan(q).any()
+    assert torch.equal(q, horizon_scores(pred, zeros, HORIZONS, gt_mask=mask, score=score))
+    assert torch.isfinite(q[0]).all() and torch.isfinite(q[2]).all()  # agent 0 stays in every horizon
+    assert torch.isfinite(q[1, :4]).all() and torch.isinf(q[1, 4:]).all()
+    per_horizon = {f: pred[:, :, :f] for f in HORIZONS}  # the IT layout
+    assert torch.equal(horizon_scores(per_horizon, holes, HORIZONS, gt_mask=mask, score=score), q)
+    assert (horizon_labels(q, HORIZONS) > 0).all()
+
+
+def test_labels_refuse_nan_scores():
+    with pytest.raises(ValueError, match="scores: NaN"):
+        horizon_labels(torch.tensor([[0.1, float("nan")], [0.2, 0.3]]), [5, 10])
+
+
 def test_bad_input():
     gt = straight().unsqueeze(0)
     pred = gt.unsqueeze(1)
@@ -86,5 +123,7 @@ def test_bad_input():
         horizon_scores(pred, gt, HORIZONS, score="hausdorff")
     with pytest.raises(ValueError, match="x: NaN coordinates"):
         horizon_scores(pred * float("nan"), gt, HORIZONS)
+    with pytest.raises(ValueError, match="gt: NaN coordinates at valid steps"):
+        horizon_scores(pred, gt * float("nan"), HORIZONS, score="fde")
     with pytest.raises(ValueError, match="scores: expected"):
         horizon_labels(torch.zeros(3, 4), HORIZONS)

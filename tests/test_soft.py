@@ -29,6 +29,16 @@ def test_soft_gradcheck_with_masks():
     assert torch.autograd.gradcheck(lambda a, b: soft_frechet_distance(a, b, mask, delta=0.5), (x, y))
 
 
+def test_soft_double_backward_is_refused():
+    # the reverse sweep is hand-written and has no derivative of its own: a second derivative through
+    # it must raise, not come back silently wrong
+    x = walks(8, 2, 5, 2).requires_grad_()
+    y = walks(9, 2, 5, 2)
+    (grad,) = torch.autograd.grad(soft_frechet_distance(x, y).sum(), x, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable|double backward|twice"):
+        torch.autograd.grad(grad.square().sum(), x)
+
+
 def test_soft_gradient_matches_exact_away_from_ties():
     # with one dominant cell, the soft gradient is that cell's distance gradient
     x = torch.tensor([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]], dtype=torch.float64, requires_grad=True)

@@ -15,31 +15,47 @@ from torch import Tensor
 
 @dataclass
 class CurvePairs:
-    """A flat batch of B curve pairs with the valid points moved to the front.
+    """A flat batch of B curve pairs over the distinct curves of each side, valid points moved to the front.
+
+    A curve shared by several pairs (the ground truth of an agent against its K modes) is stored once:
+    pair b is ``(x_curves[x_index[b]], y_curves[y_index[b]])``.
 
     Attributes:
-        x: [B, n, d] first curves, valid points first, padding zero-filled.
-        y: [B, m, d] second curves, likewise.
-        x_count: [B, n] number of valid points of ``x`` among its first t+1 steps (cumulative).
-        y_count: [B, m] likewise for ``y``.
+        x_curves: [Gx, n, d] the distinct first curves, valid points first, padding zero-filled.
+        y_curves: [Gy, m, d] the distinct second curves, likewise.
+        x_counts: [Gx, n] number of valid points of each x curve among its first t+1 steps (cumulative).
+        y_counts: [Gy, m] likewise for the y curves.
+        x_index, y_index: [B] the curve of each side in each pair.
         batch_shape: the broadcast leading shape, to reshape flat results back.
     """
 
-    x: Tensor
-    y: Tensor
-    x_count: Tensor
-    y_count: Tensor
+    x_curves: Tensor
+    y_curves: Tensor
+    x_counts: Tensor
+    y_counts: Tensor
+    x_index: Tensor
+    y_index: Tensor
     batch_shape: torch.Size
 
     @property
+    def x(self) -> Tensor:
+        """[B, n, d] the first curve of every pair (a gathered copy)."""
+        return self.x_curves[self.x_index]
+
+    @property
+    def y(self) -> Tensor:
+        """[B, m, d] the second curve of every pair."""
+        return self.y_curves[self.y_index]
+
+    @property
     def x_len(self) -> Tensor:
-        """[B] valid points of each ``x``."""
-        return self.x_count[:, -1]
+        """[B] valid points of each pair's ``x``."""
+        return self.x_counts[self.x_index, -1]
 
     @property
     def y_len(self) -> Tensor:
-        """[B] valid points of each ``y``."""
-        return self.y_count[:, -1]
+        """[B] valid points of each pair's ``y``."""
+        return self.y_counts[self.y_index, -1]
 
 
 def _check_curve(name: str, curve: Tensor) -> None:
@@ -64,22 +80,25 @@ def _check_mask(name: str, mask: Tensor | None, curve: Tensor) -> None:
 
 
 def _flatten(name: str, curve: Tensor, mask: Tensor | None, batch_shape: torch.Size,
-             dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-    """[B, T, d] curve with valid points first (stable) and zero padding, and its [B, T] running count."""
+             dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """[G, T, d] distinct curves with valid points first (stable) and zero padding, their [G, T] running
+    counts, and the [B] curve of each pair of the broadcast batch."""
     steps, dims = curve.shape[-2:]
     nan = torch.isnan(curve).any(-1)
     if (nan if mask is None else nan & mask).any():
         raise ValueError(f"{name}: NaN coordinates at valid steps")
-    curve = curve.to(dtype).expand(*batch_shape, steps, dims).reshape(-1, steps, dims)
+    lead = curve.shape[:-2]
+    index = torch.arange(lead.numel(), device=curve.device).reshape(lead).expand(batch_shape).reshape(-1)
+    curve = curve.to(dtype).reshape(-1, steps, dims)
     if mask is None:
         count = torch.arange(1, steps + 1, device=curve.device).expand(curve.shape[0], steps)
-        return curve, count
-    mask = mask.expand(*batch_shape, steps).reshape(-1, steps)
+        return curve, count, index
+    mask = mask.reshape(-1, steps)
     count = mask.cumsum(-1)
     slot = torch.where(mask, count - 1, steps)  # invalid steps go to a scratch slot, then dropped
     packed = curve.new_zeros(curve.shape[0], steps + 1, dims)
     packed.scatter_(1, slot.unsqueeze(-1).expand(-1, -1, dims), curve.masked_fill(~mask.unsqueeze(-1), 0.0))
-    return packed[:, :steps], count
+    return packed[:, :steps], count, index
 
 
 def prepare_pairs(x: Tensor, y: Tensor, x_mask: Tensor | None = None,
@@ -101,22 +120,28 @@ def prepare_pairs(x: Tensor, y: Tensor, x_mask: Tensor | None = None,
     if batch_shape.numel() == 0:
         raise ValueError(f"x and y: empty batch (leading shape {tuple(batch_shape)})")
     dtype = torch.promote_types(x.dtype, y.dtype)
-    x, x_count = _flatten("x", x, x_mask, batch_shape, dtype)
-    y, y_count = _flatten("y", y, y_mask, batch_shape, dtype)
-    return CurvePairs(x, y, x_count, y_count, batch_shape)
+    x_curves, x_counts, x_index = _flatten("x", x, x_mask, batch_shape, dtype)
+    y_curves, y_counts, y_index = _flatten("y", y, y_mask, batch_shape, dtype)
+    return CurvePairs(x_curves, y_curves, x_counts, y_counts, x_index, y_index, batch_shape)
 
 
 def end_cells(pairs: CurvePairs) -> tuple[Tensor, Tensor]:
-    """[1, B] row and column of the last valid cell of each pair (-1 for an empty curve)."""
-    return (pairs.x_len - 1).unsqueeze(0), (pairs.y_len - 1).unsqueeze(0)
+    """The last valid cell of each pair, per curve: rows [Gx, 1] and columns [Gy, 1] (-1: empty curve)."""
+    return pairs.x_counts[:, -1:] - 1, pairs.y_counts[:, -1:] - 1
 
 
 def prefix_cells(pairs: CurvePairs) -> tuple[Tensor, Tensor]:
-    """[T, B] last valid cell of the prefix pair (x[:t+1], y[:t+1]) for every step t."""
-    if pairs.x_count.shape[1] != pairs.y_count.shape[1]:
+    """The last valid cell of the prefix pair (x[:t+1], y[:t+1]) for every step t, per curve:
+    rows [Gx, T] and columns [Gy, T]."""
+    if pairs.x_counts.shape[1] != pairs.y_counts.shape[1]:
         raise ValueError("x and y: prefix distances need curves of equal step counts, got "
-                         f"{pairs.x_count.shape[1]} and {pairs.y_count.shape[1]}")
-    return (pairs.x_count - 1).t(), (pairs.y_count - 1).t()
+                         f"{pairs.x_counts.shape[1]} and {pairs.y_counts.shape[1]}")
+    return pairs.x_counts - 1, pairs.y_counts - 1
+
+
+def pair_cells(pairs: CurvePairs, rows: Tensor, cols: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-curve query cells (rows [Gx, Q], cols [Gy, Q]) -> the [Q, B] cells of every pair."""
+    return rows[pairs.x_index].t(), cols[pairs.y_index].t()
 
 
 def pairwise_sq_dist(x: Tensor, y: Tensor) -> Tensor:

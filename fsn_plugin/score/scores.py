@@ -47,7 +47,7 @@ def ade_score(pred: Tensor, gt: Tensor, gt_mask: Tensor | None, horizons: Sequen
     """Mean displacement over the valid steps of each horizon."""
     error = (pred[..., : max(horizons), :] - gt[..., : max(horizons), :]).norm(dim=-1)
     valid = torch.ones_like(error, dtype=torch.bool) if gt_mask is None else gt_mask[..., : max(horizons)].expand_as(error)
-    total = (error * valid).cumsum(-1)[..., [f - 1 for f in horizons]]
+    total = error.masked_fill(~valid, 0.0).cumsum(-1)[..., [f - 1 for f in horizons]]  # invalid steps may hold NaN
     count = valid.cumsum(-1)[..., [f - 1 for f in horizons]]
     return torch.where(count > 0, total / count.clamp(min=1), float("inf"))
 
@@ -99,6 +99,8 @@ def horizon_scores(pred: Tensor | Mapping[int, Tensor], gt: Tensor, horizons: Se
         raise ValueError(f"gt: expected a non-empty [N, T, 2] tensor, got {tuple(gt.shape)}")
     if gt_mask is not None and gt_mask.shape != gt.shape[:2]:
         raise ValueError(f"gt_mask: shape {tuple(gt_mask.shape)} does not match gt's {tuple(gt.shape[:2])}")
+    if (torch.isnan(gt).any(-1) & (True if gt_mask is None else gt_mask)).any():
+        raise ValueError("gt: NaN coordinates at valid steps (mark them invalid in gt_mask)")
     for f in horizons:
         if not 1 <= f <= gt.shape[1]:
             raise ValueError(f"horizons: {f} outside 1..{gt.shape[1]} (the ground truth's steps)")
@@ -129,9 +131,19 @@ def horizon_scores(pred: Tensor | Mapping[int, Tensor], gt: Tensor, horizons: Se
 
 
 def horizon_labels(scores: Tensor, horizons: Sequence[int]) -> Tensor:
-    """``f_gt = argmin_f q^f`` (Eq. 8) per agent: [N, H] scores -> [N] horizons, -1 where none is finite."""
+    """``f_gt = argmin_f q^f`` (Eq. 8) per agent: [N, H] scores -> [N] horizons, -1 where none is finite.
+
+    Ties go to the longest horizon: of the horizons with the minimal score, the agent is labelled with
+    the farthest it predicts equally well (a perfect prediction is labelled with the longest horizon).
+    Scores must not be NaN (``inf`` marks a horizon that cannot be scored).
+    """
     if scores.dim() != 2 or scores.shape[1] != len(horizons):
         raise ValueError(f"scores: expected [N, {len(horizons)}], got {tuple(scores.shape)}")
+    nan = torch.isnan(scores).any(1)
+    if nan.any():
+        raise ValueError(f"scores: NaN for {int(nan.sum())} of {len(scores)} agents (first: row "
+                         f"{int(nan.nonzero()[0])}); an unscorable horizon must be inf")
     table = torch.as_tensor(horizons, device=scores.device)
+    last_minimum = len(horizons) - 1 - scores.flip(1).argmin(1)  # argmin returns the first minimum
     finite = torch.isfinite(scores).any(1)
-    return torch.where(finite, table[scores.argmin(1)], -1)
+    return torch.where(finite, table[last_minimum], -1)

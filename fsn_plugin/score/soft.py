@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fsn_plugin.score._curves import (CurvePairs, end_cells, pairwise_sq_dist, prepare_pairs,
+from fsn_plugin.score._curves import (CurvePairs, end_cells, pair_cells, pairwise_sq_dist, prepare_pairs,
                                       read_cells, skew, unskew, wavefront)
 
 _FAR = 1e30  # finite stand-in for +inf: Huber smoothing of a gap this large is exact, so it carries no gradient
@@ -45,41 +45,69 @@ def _soft_cell(up: Tensor, left: Tensor, corner: Tensor, cost: Tensor, delta: fl
 
 
 class _SoftFrechetDP(torch.autograd.Function):
-    """Soft Fréchet DP on a [B, n, m] distance table with a reverse-sweep backward."""
+    """Soft Fréchet DP on a [B, n, m] distance table with a reverse-sweep backward (first order only:
+    a second derivative through it raises)."""
 
     @staticmethod
     def forward(ctx, cost: Tensor, rows: Tensor, cols: Tensor, delta: float) -> Tensor:
         diagonals = skew(cost, _FAR)
         table = wavefront(diagonals, lambda u, l, c, s: _soft_cell(u, l, c, s, delta)[0], _FAR)
-        ctx.save_for_backward(diagonals, table, rows, cols)
+        ctx.save_for_backward(diagonals, table, rows, cols, cost)
         ctx.delta, ctx.m = delta, cost.shape[-1]
         return read_cells(table, rows, cols, 0.0)
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
-        diagonals, table, rows, cols = ctx.saved_tensors
-        b, k_total, n = diagonals.shape
-        seed = torch.zeros_like(table)  # dL/dR seeded at the queried cells, same layout as `table`
-        batch = torch.arange(b, device=table.device).expand_as(rows)
-        seed.index_put_((batch, (rows + cols).clamp(min=0), rows.clamp(min=0) + 1),
-                        grad_out.masked_fill((rows < 0) | (cols < 0), 0.0), accumulate=True)
-        # adjoint[k] is dL/dR on diagonal k (column 0 is padding), swept from the last diagonal back
-        adjoint = seed
-        grad_cost = torch.zeros_like(diagonals)
-        for k in range(k_total - 1, -1, -1):
-            here = adjoint[:, k, 1:]
-            if k == 0:
-                grad_cost[:, 0] = here
-                break
-            corner = table[:, k - 2, :n] if k >= 2 else torch.full_like(here, _FAR)
-            _, (w_cost, w_up, w_left, w_corner) = _soft_cell(
-                table[:, k - 1, :n], table[:, k - 1, 1:], corner, diagonals[:, k], ctx.delta)
-            grad_cost[:, k] = here * w_cost
-            adjoint[:, k - 1, :n] += here * w_up  # cell (i-1, j) sits at column i on diagonal k-1
-            adjoint[:, k - 1, 1:] += here * w_left
-            if k >= 2:
-                adjoint[:, k - 2, :n] += here * w_corner
-        return unskew(grad_cost, ctx.m), None, None, None
+        diagonals, table, rows, cols, cost = ctx.saved_tensors
+        with torch.no_grad():
+            grad_cost = _reverse_sweep(grad_out, diagonals, table, rows, cols, ctx.delta, ctx.m)
+        if torch.is_grad_enabled():  # create_graph=True: tie the gradient to the input so that a
+            grad_cost = _FirstOrderOnly.apply(grad_cost, cost)  # second derivative raises
+        return grad_cost, None, None, None
+
+
+def _reverse_sweep(grad_out: Tensor, diagonals: Tensor, table: Tensor, rows: Tensor, cols: Tensor,
+                   delta: float, m: int) -> Tensor:
+    """[B, n, m] dL/dcost of the soft DP by one reverse sweep over the anti-diagonals."""
+    b, k_total, n = diagonals.shape
+    seed = torch.zeros_like(table)  # dL/dR seeded at the queried cells, same layout as `table`
+    batch = torch.arange(b, device=table.device).expand_as(rows)
+    seed.index_put_((batch, (rows + cols).clamp(min=0), rows.clamp(min=0) + 1),
+                    grad_out.masked_fill((rows < 0) | (cols < 0), 0.0), accumulate=True)
+    # adjoint[k] is dL/dR on diagonal k (column 0 is padding), swept from the last diagonal back
+    adjoint = seed
+    grad_cost = torch.zeros_like(diagonals)
+    for k in range(k_total - 1, -1, -1):
+        here = adjoint[:, k, 1:]
+        if k == 0:
+            grad_cost[:, 0] = here
+            break
+        corner = table[:, k - 2, :n] if k >= 2 else torch.full_like(here, _FAR)
+        _, (w_cost, w_up, w_left, w_corner) = _soft_cell(
+            table[:, k - 1, :n], table[:, k - 1, 1:], corner, diagonals[:, k], delta)
+        grad_cost[:, k] = here * w_cost
+        adjoint[:, k - 1, :n] += here * w_up  # cell (i-1, j) sits at column i on diagonal k-1
+        adjoint[:, k - 1, 1:] += here * w_left
+        if k >= 2:
+            adjoint[:, k - 2, :n] += here * w_corner
+    return unskew(grad_cost, m)
+
+
+class _FirstOrderOnly(torch.autograd.Function):
+    """Passes the soft DP's gradient on unchanged; differentiating it again raises.
+
+    ``once_differentiable`` is not enough here: the incoming gradient needs no grad, so it would let
+    a second derivative through with the DP's own term silently missing.
+    """
+
+    @staticmethod
+    def forward(ctx, grad: Tensor, source: Tensor) -> Tensor:
+        return grad.clone()
+
+    @staticmethod
+    def backward(ctx, _):
+        raise RuntimeError("soft_frechet_distance has no second derivative: double backward through its "
+                           "hand-written DP backward is not supported")
 
 
 def _point_distances(pairs: CurvePairs, eps: float) -> Tensor:
@@ -107,7 +135,7 @@ def soft_frechet_distance(x: Tensor, y: Tensor, x_mask: Tensor | None = None, y_
     if delta <= 0:
         raise ValueError(f"delta: must be positive, got {delta}")
     pairs = prepare_pairs(x, y, x_mask, y_mask)
-    rows, cols = end_cells(pairs)
+    rows, cols = pair_cells(pairs, *end_cells(pairs))
     value = _SoftFrechetDP.apply(_point_distances(pairs, eps), rows, cols, float(delta))
     return value[0].reshape(pairs.batch_shape)
 
