@@ -299,36 +299,143 @@ def test_prepare_is_strict_lenient_crash_safe_and_resumable(synthetic_data, tmp_
     assert [p["scenes"] for p in index["packs"]] == [2, 1, 1] and index["summary"]["kept"] == 4
 
 
-def test_prepare_killed_midway_leaves_whole_packs_and_resumes(synthetic_data, tmp_path):
-    import os
-    import signal
+PREPARE_SCRIPT = """
+import sys, time
+from fsn_plugin.data.argoverse1 import Argoverse1Reader
+from fsn_plugin.data.cache import make_reader, prepare
+if sys.argv[4] != "fast":  # slow: 20 ms a file; stall: and a minute on file 50 (in pack 12)
+    read = Argoverse1Reader.read_noted
+    delay = lambda path: 60 if sys.argv[4] == "stall" and path.stem == "50" else 0.02
+    Argoverse1Reader.read_noted = lambda self, path: (time.sleep(delay(path)), read(self, path))[1]
+reader = make_reader("argoverse1", map_dir=sys.argv[1])
+prepare(reader, reader.files(sys.argv[2]), sys.argv[3], workers=2, progress=False, pack_files=4)
+"""
+
+
+def start_prepare(synthetic_data, cache, speed, log: Path):
+    """The prepare script in a process writing to ``log`` (not a pipe: killed, its workers would hold it open)."""
     import subprocess
     import sys
+
+    with open(log, "w") as stream:
+        return subprocess.Popen([sys.executable, "-c", PREPARE_SCRIPT, str(synthetic_data / "map_files"),
+                                 str(synthetic_data / "train" / "data"), str(cache), speed], stdout=stream,
+                                stderr=subprocess.STDOUT)
+
+
+def running(pid: int) -> bool:
+    """Whether process ``pid`` exists and is no zombie."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def packs_in(cache: Path) -> list[Path]:
+    return [p for p in cache.glob("0*") if p.is_dir()]
+
+
+def test_prepare_killed_at_several_points_reruns_to_a_cache_identical_to_a_clean_run(synthetic_data, tmp_path,
+                                                                                     capsys):
+    """SIGKILL the main process (its pool workers live on for an instant) at several points, each time
+    starting the next run at once; a second prepare meanwhile is refused; the last run ends like a clean one."""
+    import os
+    import signal
     import time
 
-    cache = tmp_path / "cache"
-    script = ("import sys, time\n"
-              "from fsn_plugin.data.cache import make_reader, prepare\n"
-              "reader = make_reader('argoverse1', map_dir=sys.argv[1])\n"
-              "slow = reader.read\n"
-              "reader.read = lambda path, lenient=False: (time.sleep(0.05), slow(path, lenient))[1]\n"
-              "prepare(reader, reader.files(sys.argv[2]), sys.argv[3], progress=False, pack_files=2)\n")
-    process = subprocess.Popen([sys.executable, "-c", script, str(synthetic_data / "map_files"),
-                                str(synthetic_data / "train" / "data"), str(cache)])
-    deadline = time.time() + 60
-    while time.time() < deadline and len([p for p in cache.glob("0*") if p.is_dir()]) < 5:
-        time.sleep(0.02)
-    os.kill(process.pid, signal.SIGKILL)
-    process.wait()
-    packs = sorted(p for p in cache.glob("0*") if p.is_dir())
-    assert 5 <= len(packs) < 60 and not (cache / "index.json").exists()
-    for pack in packs:  # every pack that exists is whole
-        assert json.loads((pack / "counts.json").read_text())["scenes"] == 2
+    from fsn_plugin.cli import main
+
     reader = make_reader("argoverse1", map_dir=synthetic_data / "map_files")
-    summary = prepare(reader, reader.files(synthetic_data / "train" / "data"), cache, progress=False,
-                      log=lambda m: None, pack_files=2)
-    assert summary.cached == len(packs) and summary.kept == 120 and not list(cache.glob(".tmp-*"))
-    assert len(SceneCache(cache)) == 120
+    prepare(reader, reader.files(synthetic_data / "train" / "data"), tmp_path / "clean", progress=False,
+            log=lambda m: None, pack_files=4)
+    cache = tmp_path / "cache"
+    points = [lambda: bool(list(cache.glob(".tmp-*"))) and not packs_in(cache),  # the first packs being written
+              lambda: len(packs_in(cache)) >= 12,  # midway
+              lambda: len(packs_in(cache)) >= 29]  # the last pack or the index being written
+    busy = ["data", "prepare", "--format", "argoverse1", "--input", str(synthetic_data / "train" / "data"),
+            "--map-dir", str(synthetic_data / "map_files"), "--out", str(cache), "--quiet"]
+    for k, point in enumerate(points):
+        process = start_prepare(synthetic_data, cache, "stall" if k == 1 else "slow", tmp_path / "log")
+        deadline = time.time() + 60
+        while time.time() < deadline and not (cache.is_dir() and point()) and process.poll() is None:
+            time.sleep(0.005)
+        if k == 0:
+            assert main(busy) == 2  # a second prepare into the busy cache
+            err = capsys.readouterr().err.strip()
+            assert f"{cache}: cache in use: another prepare (pid {process.pid}) holds" in err, err
+            assert len(err.splitlines()) == 1
+        assert process.poll() is None or (k == len(points) - 1 and process.returncode == 0), \
+            (tmp_path / "log").read_text()
+        children = Path(f"/proc/{process.pid}/task/{process.pid}/children")
+        workers = [int(p) for p in children.read_text().split()] if children.exists() else []
+        os.kill(process.pid, signal.SIGKILL)
+        process.wait()
+        if k == 1:  # the pool workers die with their parent, the one stalled on file 50 too
+            assert len(workers) == 2
+            deadline = time.time() + 2
+            while time.time() < deadline and any(map(running, workers)):
+                time.sleep(0.01)
+            assert not any(map(running, workers))
+    rerun = start_prepare(synthetic_data, cache, "fast", tmp_path / "log")
+    rerun.wait()
+    out = (tmp_path / "log").read_text()
+    assert rerun.returncode == 0, out
+    assert snapshot(cache) == snapshot(tmp_path / "clean")
+    assert "120 records read, 120 kept" in out and "taking over the lock of pid" in out
+
+
+def test_a_pack_finished_by_a_worker_of_a_killed_run_is_kept(synthetic_data, tmp_path):
+    from fsn_plugin.data.cache import write_pack
+
+    reader = make_reader("argoverse1", map_dir=synthetic_data / "map_files")
+    scenes = [reader.read_scene(synthetic_data / "train" / "data" / "0.csv")]
+    write_pack(scenes, tmp_path / "00000-pack", {"read": 1})
+    before = snapshot(tmp_path)
+    write_pack(scenes, tmp_path / "00000-pack", {"read": 1})  # the same pack again: no OSError
+    assert snapshot(tmp_path) == before
+
+
+def test_packs_are_rebuilt_when_what_determines_them_changes(synthetic_data, tmp_path, monkeypatch):
+    import os
+
+    from fsn_plugin.data import cache as cache_module
+
+    folder, maps = tmp_path / "split", tmp_path / "maps"
+    shutil.copytree(synthetic_data / "map_files", maps)
+    folder.mkdir()
+    for k in range(6):
+        shutil.copy(synthetic_data / "train" / "data" / f"{k}.csv", folder / f"{k}.csv")
+    cache = tmp_path / "cache"
+
+    def run(reader, **options):
+        summary = prepare(reader, reader.files(folder), cache, progress=False, log=lambda m: None, pack_files=2,
+                          **options)
+        return summary.cached, sorted(p.name for p in packs_in(cache))
+
+    wide = make_reader("argoverse1", map_dir=maps, radius_m=50.0)
+    cached, first = run(wide)
+    assert cached == 0 and len(first) == 3
+    assert run(wide) == (3, first)
+    lanes_wide = len(SceneCache(cache)[0].lanes)
+    cached, narrow = run(make_reader("argoverse1", map_dir=maps, radius_m=10.0))  # another radius
+    assert cached == 0 and not set(narrow) & set(first) and len(SceneCache(cache)[0].lanes) < lanes_wide
+    assert run(wide) == (0, first)  # the old packs were removed; back to the first options
+    rewrite(folder / "3.csv", lambda ls: ls)  # the same text written again: another mtime
+    os.utime(folder / "3.csv", ns=(1, 1))
+    cached, edited = run(wide)
+    assert cached == 2 and edited[0] == first[0] and edited[1] != first[1] and edited[2] == first[2]
+    os.utime(next(maps.glob("*.xml")), ns=(1, 1))  # a map file changed
+    assert run(wide)[0] == 0
+    monkeypatch.setattr(cache_module, "FORMAT_VERSION", cache_module.FORMAT_VERSION + 1)
+    assert run(wide)[0] == 0
+    rewrite(folder / "4.csv", lambda ls: [l.replace(",AGENT,", ",OTHERS,") for l in ls])
+    assert run(wide, lenient=True)[0] == 2  # the edited file's pack only
+    with pytest.raises(DataError, match="4.csv: no focal agent"):  # strict after lenient: the pack is read again
+        run(wide)
 
 
 def test_scene_cache_without_index(tmp_path):

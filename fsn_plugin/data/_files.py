@@ -35,6 +35,11 @@ class CsvRows:
     dropped: list[str] = field(default_factory=list)
 
 
+def files_in(folder: Path) -> list[Path]:
+    """The files directly in ``folder`` (none if it is missing): a reader's map files, for the cache key."""
+    return sorted(p for p in folder.iterdir() if p.is_file()) if folder.is_dir() else []
+
+
 def read_csv_rows(path: Path, lenient: bool = False) -> CsvRows:
     """Read a CSV file (UTF-8 with or without a byte-order mark, quoted fields allowed).
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from fsn_plugin.data.maps import city_index, find_city_map
-from fsn_plugin.data._files import OneScenePerFile, read_csv_rows, require_dir, tracks_on_grid
+from fsn_plugin.data._files import OneScenePerFile, files_in, read_csv_rows, require_dir, tracks_on_grid
 from fsn_plugin.data.scene import DataError, Scene
 
 COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
@@ -58,6 +58,10 @@ class Argoverse1Reader(OneScenePerFile):
         """The sequence files of a split folder, sorted by numeric id where ids are numbers."""
         return sorted(require_dir(folder).glob("*.csv"),
                       key=lambda p: (0, int(p.stem), "") if p.stem.isdigit() else (1, 0, p.stem))
+
+    def map_files(self, path: Path) -> list[Path]:
+        """The files a scene of ``path`` may read its lanes from."""
+        return files_in(self.map_dir)
 
     def read_noted(self, path: Path) -> tuple[Scene, dict[str, int]]:
         table = read_csv_rows(path)

@@ -64,6 +64,14 @@ class Argoverse2Reader(OneScenePerFile):
     def files(self, folder: str | Path) -> list[Path]:
         return sorted(require_dir(folder).glob("*/scenario_*.parquet"))
 
+    def map_files(self, path: Path) -> list[Path]:
+        """The scenario's own map, beside it."""
+        return [self._map_file(path)]
+
+    @staticmethod
+    def _map_file(path: Path) -> Path:
+        return path.parent / f"log_map_archive_{path.stem.removeprefix('scenario_')}.json"
+
     def read_noted(self, path: Path) -> tuple[Scene, dict[str, int]]:
         try:
             import pyarrow.parquet as pq
@@ -106,7 +114,7 @@ class Argoverse2Reader(OneScenePerFile):
         category[track] = data["object_category"]
         kinds = np.empty(n, dtype=object)
         kinds[track] = data["object_type"].astype(str)
-        map_file = path.parent / f"log_map_archive_{path.stem.removeprefix('scenario_')}.json"
+        map_file = self._map_file(path)
         if not map_file.exists():
             raise DataError(path, "unknown map", f"no {map_file.name} beside the scenario")
         lanes = load_log_map(map_file)

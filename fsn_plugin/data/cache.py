@@ -6,6 +6,14 @@ scenes concatenated (``<field>.npy``) and where each scene's part lies (``<field
 is written under a temporary name and renamed into place, so a crash leaves no half-written entry,
 and a rerun only does the chunks whose pack is missing. ``index.json`` lists the packs last.
 
+A pack's name is its chunk number and a hash of everything that determines its content: the reader
+and its options, the size and modification time of its input files and of the map
+files, and :data:`FORMAT_VERSION`; change any of them and the pack is rebuilt (packs no longer listed
+are removed). A strict run also rebuilds the packs a lenient run made. One ``prepare`` at a time works on a cache: it holds ``.lock`` (an ``flock`` on a file
+naming its pid); a second one is refused while the owner runs, and the lock file of a killed run is
+reported and taken over. Pool workers die with the process that started them, and a pack that a
+worker of a killed run finished meanwhile is kept (it has the same name, so the same content).
+
 Loading maps the packs into memory (``np.load(mmap_mode="r")``): a scene is a handful of slices (copied,
 so its arrays are ordinary writable ones), so loading costs microseconds and memory stays bounded however
 large the split is.
@@ -16,12 +24,19 @@ reason, over the whole split (packs made by earlier runs included).
 """
 from __future__ import annotations
 
+import ctypes
+import errno
+import fcntl
 import hashlib
 import json
 import mmap
 import multiprocessing
 import os
+import re
 import shutil
+import signal
+import sys
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +50,10 @@ from fsn_plugin.data.scene import DataError, Scene
 from fsn_plugin.io import atomic_write_json
 
 INDEX = "index.json"
+LOCK = ".lock"
 PACK_FILES = 512
+FORMAT_VERSION = 2  # bump when the pack layout or what a reader makes of a file changes
+_PACK_NAME = re.compile(r"\d{5}-[0-9a-f]{16}")
 _MAX_DIMS = 4
 
 
@@ -78,7 +96,7 @@ class Summary:
 
 def write_pack(scenes: list[Scene], folder: Path, counts: dict) -> None:
     """Write ``scenes`` as one pack at ``folder`` (temporary folder, then one rename)."""
-    tmp = folder.parent / f".tmp-{folder.name}-{os.getpid()}"
+    tmp = folder.parent / f".tmp-{folder.name}-{os.getpid()}"  # the pid tells whether its writer still runs
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     arrays = [scene.to_arrays() for scene in scenes]
@@ -95,12 +113,17 @@ def write_pack(scenes: list[Scene], folder: Path, counts: dict) -> None:
         np.save(tmp / f"{key}.npy", np.concatenate(present))
         np.save(tmp / f"{key}.meta.npy", meta)
     (tmp / "counts.json").write_text(json.dumps(counts | {"scenes": len(scenes)}))
-    os.replace(tmp, folder)
+    try:
+        os.replace(tmp, folder)
+    except OSError as error:  # a worker of a killed run finished this pack meanwhile: same name, same content
+        if error.errno not in (errno.ENOTEMPTY, errno.EEXIST) or not (folder / "counts.json").is_file():
+            raise
+        shutil.rmtree(tmp)
 
 
 def _pack_job(job: tuple) -> dict:
     reader, paths, folder, lenient = job
-    scenes, counts = [], {"read": 0, "kept": 0, "skipped": Counter(), "notes": Counter()}
+    scenes, counts = [], {"read": 0, "kept": 0, "skipped": Counter(), "notes": Counter(), "lenient": lenient}
     for path in paths:
         result = reader.read(path, lenient=lenient)
         scenes.extend(result.scenes)
@@ -112,9 +135,95 @@ def _pack_job(job: tuple) -> dict:
     return counts
 
 
-def _pack_name(number: int, paths: list[Path]) -> str:
-    digest = hashlib.sha1("\n".join(str(p) for p in paths).encode()).hexdigest()[:10]
+def _stat(path: Path) -> list:
+    try:
+        info = path.stat()
+    except OSError:
+        return [str(path), None, None]
+    return [str(path), info.st_size, info.st_mtime_ns]
+
+
+def _pack_name(number: int, reader: Any, paths: list[Path]) -> str:
+    """``<number>-<hash>``: the hash covers all that determines the pack's content (see the module doc)."""
+    key = {"format": FORMAT_VERSION, "reader": f"{type(reader).__module__}.{type(reader).__qualname__}",
+           "options": vars(reader), "files": [_stat(p) for p in paths],
+           "maps": [_stat(p) for p in sorted({m for p in paths for m in reader.map_files(p)})]}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return f"{number:05d}-{digest}"
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, killed and not yet reaped, does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def _read_pid(fd: int) -> int | None:
+    text = os.pread(fd, 64, 0).decode(errors="replace").strip()
+    return int(text) if text.isdigit() else None
+
+
+def _lock(cache_dir: Path, log: Callable[[str], None], wait_s: float = 10.0) -> int:
+    """Take ``cache_dir/.lock``; return its descriptor. Refused while a running process holds it."""
+    path = cache_dir / LOCK
+    deadline = time.monotonic() + wait_s
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = _read_pid(fd)
+            os.close(fd)
+            if owner is None or _alive(owner) or time.monotonic() > deadline:
+                raise DataError(cache_dir, "cache in use", f"another prepare (pid {owner}) holds {path}; "
+                                                            "wait for it to end") from None
+            time.sleep(0.05)  # its owner has ended and the kernel is releasing the lock
+            continue
+        try:
+            current = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            current = False
+        if not current:  # released and removed by its owner between our open and flock: start over
+            os.close(fd)
+            continue
+        stale = _read_pid(fd)
+        if stale is not None:
+            log(f"{cache_dir}: taking over the lock of pid {stale}, which ended without releasing it")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        return fd
+
+
+def _unlock(cache_dir: Path, fd: int) -> None:
+    (cache_dir / LOCK).unlink(missing_ok=True)
+    os.close(fd)
+
+
+def _remove_leftovers(cache_dir: Path) -> None:
+    """Temporary packs whose writer has ended and temporary index files (left by a killed run)."""
+    for tmp in cache_dir.glob(".tmp-*"):
+        pid = tmp.name.rsplit("-", 1)[-1]
+        if not (pid.isdigit() and _alive(int(pid))):
+            shutil.rmtree(tmp, ignore_errors=True)
+    for tmp in cache_dir.glob(f".{INDEX}.*.tmp"):
+        tmp.unlink(missing_ok=True)
+
+
+def _worker_start(lock_fd: int, parent: int) -> None:
+    """Pool worker set-up: die with the parent (Linux), and do not hold the parent's cache lock."""
+    os.close(lock_fd)
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent ended before the line above
+        os._exit(1)
 
 
 def prepare(reader: Any, files: list[Path], cache_dir: str | Path, *, workers: int = 1, lenient: bool = False,
@@ -122,22 +231,36 @@ def prepare(reader: Any, files: list[Path], cache_dir: str | Path, *, workers: i
     """Fill ``cache_dir`` with the scenes of ``files``; return the summary (also printed through ``log``)."""
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
-    for stale in cache_dir.glob(".tmp-*"):  # left by a crash
-        shutil.rmtree(stale, ignore_errors=True)
-    files = [Path(f) for f in files]
+    lock = _lock(cache_dir, log)
+    try:
+        summary = _prepare_locked(reader, [Path(f) for f in files], cache_dir, workers, lenient, progress, pack_files,
+                                  lock)
+    finally:
+        _unlock(cache_dir, lock)
+    log(f"{cache_dir}: {summary.line()}")
+    return summary
+
+
+def _prepare_locked(reader, files, cache_dir, workers, lenient, progress, pack_files, lock) -> Summary:
+    _remove_leftovers(cache_dir)
     chunks = [files[i: i + pack_files] for i in range(0, len(files), pack_files)]
-    names = [_pack_name(k, chunk) for k, chunk in enumerate(chunks)]
+    names = [_pack_name(k, reader, chunk) for k, chunk in enumerate(chunks)]
     summary = Summary()
     jobs = []
     for name, chunk in zip(names, chunks):
-        if (cache_dir / name).is_dir():
+        made = cache_dir / name / "counts.json"
+        counts = json.loads(made.read_text()) if made.is_file() else None
+        if counts is not None and (lenient or not counts["lenient"]):
             summary.cached += 1
-            summary.add(json.loads((cache_dir / name / "counts.json").read_text()))
+            summary.add(counts)
         else:
+            if counts is not None:  # made by a lenient run: a strict run reads its files again
+                shutil.rmtree(cache_dir / name)
             jobs.append((reader, chunk, cache_dir / name, lenient))
     bar = tqdm(total=sum(len(job[1]) for job in jobs), desc=f"prepare {cache_dir.name}", disable=not progress,
                unit="file")
-    pool = multiprocessing.get_context("fork").Pool(workers) if workers > 1 and len(jobs) > 1 else None
+    pool = multiprocessing.get_context("fork").Pool(workers, _worker_start, (lock, os.getpid())) \
+        if workers > 1 and len(jobs) > 1 else None
     try:
         for job, counts in zip(jobs, pool.imap(_pack_job, jobs) if pool else map(_pack_job, jobs)):
             summary.add(counts)
@@ -146,11 +269,15 @@ def prepare(reader: Any, files: list[Path], cache_dir: str | Path, *, workers: i
         bar.close()
         if pool:
             pool.terminate()
+            pool.join()
     packs = [{"name": name, "scenes": json.loads((cache_dir / name / "counts.json").read_text())["scenes"]}
              for name in names]
     atomic_write_json(cache_dir / INDEX, {"packs": packs, "summary": {
         "read": summary.read, "kept": summary.kept, "skipped": dict(summary.skipped), "notes": dict(summary.notes)}})
-    log(f"{cache_dir}: {summary.line()}")
+    for old in cache_dir.iterdir():  # packs of other inputs or options
+        if old.is_dir() and _PACK_NAME.fullmatch(old.name) and old.name not in names:
+            shutil.rmtree(old)
+    _remove_leftovers(cache_dir)
     return summary
 
 

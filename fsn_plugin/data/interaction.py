@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fsn_plugin.data._files import read_csv_rows, require_dir, tracks_on_grid
+from fsn_plugin.data._files import files_in, read_csv_rows, require_dir, tracks_on_grid
 from fsn_plugin.data.maps import LaneIndex
 from fsn_plugin.data.scene import DataError, LaneMap, ReadResult, Scene
 
@@ -167,6 +167,10 @@ class InteractionReader:
 
     def files(self, folder: str | Path) -> list[Path]:
         return sorted(require_dir(folder).rglob("*.csv"))
+
+    def map_files(self, path: Path) -> list[Path]:
+        """The files a scene of ``path`` may read its lanes from."""
+        return files_in(self.map_dir)
 
     def _location(self, path: Path, case_file: bool) -> str:
         if self.location:
