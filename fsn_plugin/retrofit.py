@@ -185,6 +185,15 @@ class FSNModel(nn.Module):
             return self.fsn.losses(batch, labels, **loss_options)
         raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
 
+    def prepare_training(self, train_apm: bool = False) -> FSNModel:
+        """Freeze what FSN's objective gives no gradient: the backbone's own decoder (the bank replaces
+        it) and, unless ``train_apm`` (``apm_weight > 0``), the pre-trained APM. DDP needs every
+        trainable parameter to get a gradient (with routes ``label``/``apm`` a sub-decoder may get no
+        agent in a batch: use ``find_unused_parameters=True`` there)."""
+        self.fsn.backbone.decoder.requires_grad_(False)
+        self.fsn.apm.requires_grad_(train_apm)
+        return self
+
     def losses(self, batch: Any, labels: Tensor | None, **options) -> dict[str, Tensor]:
         """``self(batch, labels=labels, mode="loss", **options)``."""
         return self(batch, labels=labels, mode="loss", **options)
