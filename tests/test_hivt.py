@@ -1,5 +1,9 @@
 """HiVT: the official state_dict layout, the data transform, the adapter, and the official checkout (optional)."""
+import io
 import os
+import pickle
+import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -8,9 +12,11 @@ import torch
 from torch_geometric.data import Batch
 
 from fsn_hivt.model import HiVT, load_hivt_checkpoint
+from fsn_hivt.official import official_hparams
 from fsn_hivt.plugin import OPTIONS, agent_frame_future
 from fsn_hivt.transform import hivt_transform
 from fsn_plugin.data.argoverse1 import Argoverse1Reader
+from fsn_plugin.data.maps import city_index
 from fsn_plugin.plugins import AdapterManager
 from fsn_plugin.retrofit import retrofit
 from fsn_plugin.testing import check_adapter
@@ -61,6 +67,11 @@ def test_transform_frames_and_masks(av1_scenes, hivt_batch):
     assert (data.lane_actor_vectors.norm(dim=-1) < 50).all()
     assert hivt_batch.lane_actor_index[0].max() < hivt_batch.lane_vectors.shape[0]
     assert hivt_batch.lane_actor_index[1].max() < hivt_batch.num_nodes
+
+
+def test_official_arithmetic_option_is_a_bool(av1_scenes):
+    with pytest.raises(ValueError, match="model option official_arithmetic: expected true or false, got 'yes'"):
+        hivt_transform(av1_scenes[0], {**OPTIONS, "official_arithmetic": "yes"})
 
 
 def test_adapter_conformance_and_target_frame(hivt_batch):
@@ -125,24 +136,74 @@ def official():
     return import_official(repo)
 
 
-def test_official_checkout_imports_in_isolation(official):
-    import sys
+def perturbed(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
+    """``model`` with every parameter moved by seeded Gaussian noise of a trained model's scale: standard
+    deviation 0.05 plus half the parameter's own spread (LayerNorm gains 1 +- 0.05, zero biases +- 0.05)."""
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for parameter in model.parameters():
+            spread = parameter.std() if parameter.numel() > 1 else torch.tensor(0.0)
+            parameter.add_(torch.randn(parameter.shape, generator=generator) * (0.05 + 0.5 * spread))
+    return model
 
-    assert not {"models", "utils", "losses", "metrics"} & set(sys.modules)
-    assert official.HiVT.__module__.startswith("fsn_hivt_official.")
+
+def outputs(model, batch) -> tuple[torch.Tensor, torch.Tensor]:
+    with torch.no_grad():
+        return model(batch.clone())
+
+
+def assert_same_outputs(ours, theirs) -> None:
+    """``(y_hat, pi)`` of both implementations agree to 1e-5; prints the largest differences (``-rP``)."""
+    gaps = [float((a - b).abs().max()) for a, b in zip(ours, theirs)]
+    print(f"max |ours - official|: y_hat {gaps[0]:.3g}, pi {gaps[1]:.3g}")
+    assert max(gaps) <= 1e-5
+
+
+def test_official_checkout_imports_in_isolation(official):
+    assert not {"models", "utils", "losses", "metrics", "datasets", "argoverse"} & set(sys.modules)
+    assert official.HiVT.__module__ == f"{official.package}.models.hivt"
+    assert sys.modules[official.HiVT.__module__].HiVT is official.HiVT
+
+
+def round_trip(hivt, scene) -> None:
+    """A model and a sample of checkout ``hivt`` pickle and come back as its classes."""
+    torch.manual_seed(0)
+    model = perturbed(hivt.HiVT(**official_hparams(embed_dim=16, num_heads=2))).eval()
+    buffer = io.BytesIO()
+    torch.save(model, buffer)
+    buffer.seek(0)
+    loaded = torch.load(buffer, weights_only=False)  # a whole pickled module, written just above
+    assert type(loaded) is hivt.HiVT
+    assert torch.equal(outputs(loaded, scene)[0], outputs(model, scene)[0])
+    sample = hivt.TemporalData(**scene.get_example(0).to_dict())
+    assert type(pickle.loads(pickle.dumps(sample))) is hivt.TemporalData
+
+
+def test_official_objects_pickle_and_a_second_checkout_keeps_the_first(official, hivt_batch, tmp_path):
+    from fsn_hivt.official import import_official
+
+    scene = Batch.from_data_list([hivt_batch.get_example(0)])
+    round_trip(official, scene)
+    copy = tmp_path / "HiVT-copy"
+    shutil.copytree(official.repo, copy, ignore=shutil.ignore_patterns("checkpoints", "assets", ".git"))
+    second = import_official(copy)
+    assert second.HiVT is not official.HiVT and second.HiVT.__module__ != official.HiVT.__module__
+    assert sys.modules[official.HiVT.__module__].HiVT is official.HiVT
+    assert sys.modules[second.HiVT.__module__].HiVT is second.HiVT
+    round_trip(second, scene)
+    round_trip(official, scene)
 
 
 def test_official_and_ours_give_the_same_outputs(official, hivt_batch, tmp_path):
-    from fsn_hivt.official import official_hparams
-
     torch.manual_seed(0)
     theirs = official.HiVT(**official_hparams()).eval()
+    fresh = outputs(theirs, hivt_batch)
+    perturbed(theirs)
     ours = HiVT(**OPTIONS).eval()
     ours.load_state_dict(theirs.state_dict(), strict=True)
-    with torch.no_grad():
-        a = ours(hivt_batch)
-        b = theirs(hivt_batch.clone())
-    assert torch.allclose(a[0], b[0], atol=1e-5) and torch.allclose(a[1], b[1], atol=1e-5)
+    a, b = outputs(ours, hivt_batch), outputs(theirs, hivt_batch)
+    assert (b[0][..., :2] - fresh[0][..., :2]).abs().max() > 1.0  # the perturbation moves the predictions
+    assert_same_outputs(a, b)
     check_adapter("hivt", theirs, hivt_batch)
     torch.save({"state_dict": theirs.state_dict(), "hyper_parameters": dict(theirs.hparams)}, tmp_path / "hivt.ckpt")
     assert torch.equal(load_hivt_checkpoint(tmp_path / "hivt.ckpt").eval()(hivt_batch)[0], b[0])
@@ -153,3 +214,86 @@ def test_official_and_ours_give_the_same_outputs(official, hivt_batch, tmp_path)
     samples = [official.TemporalData(**{k: v for k, v in hivt_batch.get_example(i).to_dict().items()})
                for i in range(2)]
     Batch.from_data_list(samples)  # the official TemporalData batches on PyG 2 (its __inc__ is fixed)
+
+
+@pytest.mark.parametrize("option", [{"rotate": False}, {"parallel": True}], ids=["rotate=False", "parallel=True"])
+def test_official_options_run_and_match_ours(official, hivt_batch, option):
+    torch.manual_seed(0)
+    size = {"embed_dim": 32, "num_heads": 4}
+    theirs = perturbed(official.HiVT(**official_hparams(**size, **option))).eval()
+    ours = HiVT(**{**OPTIONS, **size, **option}).eval()  # ours runs the steps as one graph whatever `parallel` says
+    ours.load_state_dict(theirs.state_dict(), strict=True)
+    assert_same_outputs(outputs(ours, hivt_batch), outputs(theirs, hivt_batch))
+
+
+class CenterlineMap:
+    """Stands in for argoverse-api's ``ArgoverseMap`` in the official preprocessing, on the shared lane
+    centerlines. A lane query returns the lanes with a point within the range of the point (the reader's
+    rule, so that both pipelines see the same lanes; argoverse-api intersects lane bounding boxes); lanes
+    have no attributes (as the centerline files). ``visited`` records the order in which lanes are read."""
+
+    def __init__(self, map_dir: Path) -> None:
+        self.map_dir, self.visited = map_dir, []
+
+    def _lanes(self, city: str):
+        return city_index(str(self.map_dir / f"{city}_centerlines.npz"))
+
+    def get_lane_ids_in_xy_bbox(self, x, y, city, radius):
+        index = self._lanes(city)
+        return index.lanes.lane_ids[index.near(np.array([[float(x), float(y)]]), radius)].tolist()
+
+    def get_lane_segment_centerline(self, lane_id, city):
+        lanes = self._lanes(city).lanes
+        self.visited.append(lane_id)
+        line = lanes.centerline(int(np.flatnonzero(lanes.lane_ids == lane_id)[0]))
+        return np.column_stack([line, np.zeros(len(line))])  # x, y, z as argoverse-api
+
+    def lane_is_in_intersection(self, lane_id, city):
+        return False
+
+    def get_lane_turn_direction(self, lane_id, city):
+        return "NONE"
+
+    def lane_has_traffic_control_measure(self, lane_id, city):
+        return False
+
+
+def test_official_arithmetic_reproduces_the_official_preprocessing(official, real_data):
+    pytest.importorskip("pandas")
+    maps = real_data / "argoverse1" / "map_centerlines"
+    reader = Argoverse1Reader(maps)
+    options = {**OPTIONS, "official_arithmetic": True}
+    heading_gap = 0.0
+    for path in reader.files(real_data / "argoverse1" / "forecasting" / "val" / "data")[:8]:
+        standin = CenterlineMap(maps)
+        theirs = official.process_argoverse("val", str(path), standin, OPTIONS["local_radius"])
+        scene = reader.read_scene(path)
+        ours = hivt_transform(scene, options)
+        # the same lanes, read in another order: permute our lane segments into the official order
+        segments = np.diff(scene.lanes.offsets) - 1
+        first = dict(zip(scene.lanes.lane_ids.tolist(), np.cumsum(segments) - segments))
+        count = dict(zip(scene.lanes.lane_ids.tolist(), segments))
+        assert sorted(standin.visited) == sorted(first)
+        order = torch.as_tensor(np.concatenate([np.arange(first[k], first[k] + count[k]) for k in standin.visited]))
+        for key in ("lane_vectors", "is_intersections", "turn_directions", "traffic_controls"):
+            assert torch.equal(ours[key][order], theirs[key]), (path.name, key)
+
+        def edges(index, vectors):  # lane-actor edges in (lane, actor) order
+            key = index[0] * ours.num_nodes + index[1]
+            sort = torch.argsort(key)
+            return key[sort], vectors[sort]
+
+        mine = edges(torch.stack([torch.argsort(order)[ours.lane_actor_index[0]], ours.lane_actor_index[1]]),
+                     ours.lane_actor_vectors)
+        official_edges = edges(theirs["lane_actor_index"], theirs["lane_actor_vectors"])
+        assert torch.equal(mine[0], official_edges[0]) and torch.equal(mine[1], official_edges[1]), path.name
+        for key in ("x", "positions", "y", "edge_index", "padding_mask", "bos_mask", "rotate_angles", "origin",
+                    "theta"):
+            assert ours[key].dtype == theirs[key].dtype and torch.equal(ours[key], theirs[key]), (path.name, key)
+        for key in ("num_nodes", "av_index", "agent_index", "city"):
+            assert ours[key] == theirs[key], (path.name, key)
+        assert int(ours.seq_id) == theirs["seq_id"]
+        default = hivt_transform(scene, OPTIONS)
+        heading_gap = max(heading_gap, float((default.rotate_angles - theirs["rotate_angles"]).abs().max()))
+    print(f"largest agent heading gap without official_arithmetic: {heading_gap:.3g} rad")
+    assert heading_gap > 1.0  # without the option, a heading decided by rounding noise comes out otherwise

@@ -19,7 +19,7 @@ from fsn_plugin.types import AdapterSpec, DecoderCall, Prediction, Target
 
 OPTIONS = {"historical_steps": 20, "future_steps": 30, "num_modes": 6, "rotate": True, "node_dim": 2, "edge_dim": 2,
            "embed_dim": 64, "num_heads": 8, "dropout": 0.1, "num_temporal_layers": 4, "num_global_layers": 3,
-           "local_radius": 50.0}
+           "local_radius": 50.0, "official_arithmetic": False}
 
 
 def agent_frame_future(batch, index, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:

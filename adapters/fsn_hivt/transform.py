@@ -6,6 +6,8 @@ the history; an agent not seen at the last observed step, or seen there with few
 steps, gets its future masked. Lanes are the scene's lanes (within ``local_radius`` of an agent at the
 last observed step), one vector per centerline segment, with lane-actor edges shorter than the radius.
 Lane attributes the source map lacks (code -1) become 0 (no intersection, no turn, no control).
+The arithmetic is float64 by default; the model option ``official_arithmetic`` reproduces the float32
+arithmetic of the authors' preprocessing (``process_argoverse``) instead.
 """
 from __future__ import annotations
 
@@ -25,40 +27,61 @@ class HiVTData(Data):
         return super().__inc__(key, value, *args, **kwargs)
 
 
-def _rotation(theta: float) -> np.ndarray:
-    """R such that ``v @ R`` rotates row vectors by -theta."""
-    c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, -s], [s, c]])
+def _rotate(points: np.ndarray, cos, sin) -> np.ndarray:
+    """``points @ [[cos, -sin], [sin, cos]]`` for points [..., 2] (m), i.e. rotated by -theta: each product
+    and the sum rounded on its own, as torch's CPU ``matmul`` (MKL) computes the official preprocessing's
+    ``xy @ rotate_mat`` (checked bit for bit against it in tests/test_hivt.py)."""
+    x, y = points[..., 0], points[..., 1]
+    return np.stack([x * cos + y * sin, y * cos - x * sin], -1)
+
+
+def _angle(vector: np.ndarray) -> torch.Tensor:
+    """The direction of one 2-vector (rad, 0 for a zero vector), by torch's scalar ``atan2``."""
+    vector = torch.from_numpy(np.ascontiguousarray(vector))
+    return torch.atan2(vector[1], vector[0])
 
 
 def hivt_transform(scene: Scene, options: dict) -> HiVTData:
-    """One scene -> one :class:`HiVTData` (fields documented on the hook ``fsn_transform``)."""
+    """One scene -> one :class:`HiVTData` (fields documented on the hook ``fsn_transform``).
+
+    ``options["official_arithmetic"]`` (default False): compute as the authors' ``process_argoverse`` does,
+    in float32 on city coordinates rounded to float32, with the same rounding at every step; else in
+    float64, rounded to float32 at the end. The two differ where a heading is decided by sub-millimetre
+    noise (a stationary ego vehicle or agent).
+    """
     history, future = options["historical_steps"], options["future_steps"]
     radius = options["local_radius"]
+    official = options.get("official_arithmetic", False)
+    if not isinstance(official, bool):
+        raise ValueError(f"model option official_arithmetic: expected true or false, got {official!r}")
+    dtype = np.float32 if official else np.float64
     now = history - 1
     steps = history + future
     seen = scene.valid[:, :history].any(1)
     rows = np.flatnonzero(seen)
+
+    def city(points: np.ndarray) -> np.ndarray:  # city coordinates (m) in the working precision
+        return np.nan_to_num(points).astype(dtype)
+
     anchor = scene.av_index if scene.av_index >= 0 and seen[scene.av_index] else int(np.flatnonzero(scene.focal)[0])
-    origin = scene.positions[anchor, now]
-    before = scene.positions[anchor, now - 1] if scene.valid[anchor, now - 1] else origin
-    theta = float(np.arctan2(*(origin - before)[::-1])) if np.any(origin != before) else 0.0
-    rot = _rotation(theta)
+    origin = city(scene.positions[anchor, now])
+    before = city(scene.positions[anchor, now - 1]) if scene.valid[anchor, now - 1] else origin
+    theta = _angle(origin - before)
+    cos, sin = dtype(torch.cos(theta)), dtype(torch.sin(theta))
 
     n = len(rows)
     valid = np.zeros((n, steps), dtype=bool)
     available = min(steps, scene.num_steps)
     valid[:, :available] = scene.valid[rows, :available]
-    positions = np.zeros((n, steps, 2))
+    positions = np.zeros((n, steps, 2), dtype=dtype)
     positions[:, :available] = np.where(valid[:, :available, None],
-                                        (np.nan_to_num(scene.positions[rows, :available]) - origin) @ rot, 0.0)
+                                        _rotate(city(scene.positions[rows, :available]) - origin, cos, sin), 0.0)
     padding = ~valid
-    angles = np.zeros(n)
+    angles = torch.zeros(n, dtype=torch.float32)
     for i in range(n):
         past = np.flatnonzero(valid[i, :history])
         if len(past) > 1:
-            step = positions[i, past[-1]] - positions[i, past[-2]]
-            angles[i] = np.arctan2(step[1], step[0])
+            angles[i] = _angle(positions[i, past[-1]] - positions[i, past[-2]])
         else:  # no heading: no prediction
             padding[i, history:] = True
     padding[padding[:, now], history:] = True  # unseen now: no prediction
@@ -66,22 +89,27 @@ def hivt_transform(scene: Scene, options: dict) -> HiVTData:
     bos[:, 0] = ~padding[:, 0]
     bos[:, 1:] = padding[:, : history - 1] & ~padding[:, 1:history]
 
-    x = np.zeros((n, history, 2))
+    x = np.zeros((n, history, 2), dtype=dtype)
     both = ~(padding[:, : history - 1] | padding[:, 1:history])
     x[:, 1:] = np.where(both[..., None], positions[:, 1:history] - positions[:, : history - 1], 0.0)
     fut = ~(padding[:, now: now + 1] | padding[:, history:])
     y = np.where(fut[..., None], positions[:, history:] - positions[:, now: now + 1], 0.0)
 
     lanes = scene.lanes
-    lane_points = [(lanes.centerline(k) - origin) @ rot for k in range(len(lanes))]
-    starts = np.concatenate([p[:-1] for p in lane_points]) if lane_points else np.zeros((0, 2))
-    vectors = np.concatenate([np.diff(p, axis=0) for p in lane_points]) if lane_points else np.zeros((0, 2))
-    per_lane = np.array([len(p) - 1 for p in lane_points], dtype=np.int64)
+    lane_points = _rotate(city(lanes.points) - origin, cos, sin)  # [P, 2], lanes one after another
+    last = np.zeros(len(lane_points), dtype=bool)
+    last[lanes.offsets[1:] - 1] = True  # a lane's last point starts no vector
+    first = np.flatnonzero(~last)
+    starts, vectors = lane_points[first], lane_points[first + 1] - lane_points[first]
+    per_lane = np.maximum(np.diff(lanes.offsets) - 1, 0)
     attrs = {name: np.repeat(np.maximum(getattr(lanes, name), 0), per_lane).astype(np.uint8)
              for name in ("is_intersection", "turn_direction", "traffic_control")}
     actors = np.flatnonzero(~padding[:, now])
     offsets = starts[:, None, :] - positions[None, actors, now]  # [L, A, 2]
-    close = np.linalg.norm(offsets, axis=-1) < radius
+    distance = np.hypot(offsets[..., 0], offsets[..., 1])
+    close = distance < radius
+    edge = np.abs(distance - radius) < 1e-3  # within rounding of the radius: decided by torch's norm, as officially
+    close[edge] = torch.linalg.vector_norm(torch.from_numpy(offsets[edge]), dim=-1).numpy() < radius
     lane_index, actor_pos = np.nonzero(close)
 
     source, target = np.nonzero(~np.eye(n, dtype=bool))  # all ordered pairs
@@ -90,12 +118,12 @@ def hivt_transform(scene: Scene, options: dict) -> HiVTData:
     return HiVTData(
         x=f32(x), positions=f32(positions), y=f32(y) if scene.has_future else None, num_nodes=n,
         edge_index=torch.as_tensor(np.stack([source, target]), dtype=torch.long),
-        padding_mask=torch.as_tensor(padding), bos_mask=torch.as_tensor(bos), rotate_angles=f32(angles),
+        padding_mask=torch.as_tensor(padding), bos_mask=torch.as_tensor(bos), rotate_angles=angles,
         lane_vectors=f32(vectors), is_intersections=torch.as_tensor(attrs["is_intersection"]),
         turn_directions=torch.as_tensor(attrs["turn_direction"]),
         traffic_controls=torch.as_tensor(attrs["traffic_control"]),
         lane_actor_index=torch.as_tensor(np.stack([lane_index, actors[actor_pos]]), dtype=torch.long),
         lane_actor_vectors=f32(offsets[lane_index, actor_pos]),
         seq_id=scene.scene_id, av_index=int(np.searchsorted(rows, anchor)),
-        agent_index=agent, city=scene.city, origin=f32(origin[None]), theta=torch.tensor(theta),
+        agent_index=agent, city=scene.city, origin=f32(origin[None]), theta=theta.float(),
         scored=torch.as_tensor(scene.scored[rows]))
