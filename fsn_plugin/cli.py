@@ -46,6 +46,16 @@ def cmd_demo(args) -> None:
     _run(Path(str(config)), overrides, args.quiet)
 
 
+def cmd_eval(args) -> None:
+    from fsn_plugin.protocol.runner import Protocol
+
+    protocol = Protocol.finished(args.run_dir, quiet=args.quiet, device=args.device)
+    name = args.name or (args.data.parent.name if args.data.name == "data" else args.data.name)
+    out_dir = protocol.evaluate_split(args.data, args.map_dir, args.format or protocol.cfg["data"]["format"], name)
+    print((out_dir / "table1.md").read_text())
+    print(f"report: {out_dir}/ (table1.md, table2.md, per_agent.npz, results.json, figures)")
+
+
 def cmd_generate(args) -> None:
     from fsn_plugin.data.synthetic import generate_dataset
 
@@ -104,6 +114,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="runs/demo-data", help="where the generated scenes go")
     with_overrides(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("eval", help="evaluate a finished run's models on another split")
+    p.add_argument("run_dir", type=Path, help="the run folder (holds manifest.json)")
+    p.add_argument("--data", required=True, type=Path, help="the split's folder")
+    p.add_argument("--map-dir", required=True, type=Path)
+    p.add_argument("--format", choices=["argoverse1", "argoverse2", "interaction"], help="default: the run's")
+    p.add_argument("--name", help="names the output folder eval-<name> (default: the split's folder name)")
+    p.add_argument("--device", help="default: the run's")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("generate", help="write synthetic scenes in the Argoverse 1 formats")
     p.add_argument("out", type=Path)

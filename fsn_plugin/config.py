@@ -20,7 +20,8 @@ from fsn_plugin.horizons import parse_horizons
 
 DEFAULTS: dict[str, Any] = {
     "name": "run",
-    "seed": 0,
+    "seed": 0,  # IR, IT, labels and the pre-trained APM
+    "seeds": None,  # IR+ft and every FSN variant (with its APM refit) repeat under each; default [seed]
     "device": "cpu",
     "adapter": "example",
     "model": {},
@@ -52,22 +53,28 @@ DEFAULTS: dict[str, Any] = {
         "grad_clip": 5.0,
         "num_workers": 0,
     },
-    "labels": {"source": "it", "score": "frechet", "reduction": "min"},
-    "apm": {"epochs": 20, "lr": 1.0e-3, "hidden": None, "batch_size": 256},
-    "fsn": {"epochs": 8, "lambda_kl": 0.5, "temperature": 1.0, "route": "all", "lr": None},
-    "ablation": {"scores": ["frechet", "fde", "ade"], "kl": [True, False]},
-    "eval": {"batch_size": 64, "miss_threshold_m": 2.0},
+    # full_future_only: the APM trains on agents whose ground truth covers all F future steps (a track that
+    # ends early bounds its label from above)
+    "labels": {"source": "it", "score": "frechet", "reduction": "min", "full_future_only": True},
+    # refit: each FSN variant's APM is refit on its final frozen encoder (else the pre-trained APM is used)
+    "apm": {"epochs": 20, "lr": 1.0e-3, "hidden": None, "batch_size": 256, "refit": True},
+    # warm_start: every sub-decoder of the bank starts as a copy of the trained backbone decoder
+    "fsn": {"epochs": 8, "lambda_kl": 0.5, "temperature": 1.0, "route": "all", "lr": None, "warm_start": True},
+    # seeds: the seeds of the Table 2 variants other than Table 1's FSN (default: ``seeds``; a subset of it)
+    "ablation": {"scores": ["frechet", "fde", "ade"], "kl": [True, False], "seeds": None},
+    # cv_window: the constant-velocity reference continues the mean velocity of this many last observations
+    "eval": {"batch_size": 64, "miss_threshold_m": 2.0, "cv_window": 20},
     "output": {"root": "runs", "plots": True, "scene_figures": 4},
 }
 
 CHOICES = {
-    "labels.source": ("it", "ir"),
+    "labels.source": ("it", "ir", "bank"),
     "labels.reduction": ("min", "top1", "all"),
     "fsn.route": ("all", "label", "apm"),
     "data.format": ("argoverse1", "argoverse2", "interaction"),
 }
 POSITIVE_INTS = ("train.epochs", "train.batch_size", "apm.epochs", "apm.batch_size", "eval.batch_size",
-                 "horizons.future")
+                 "horizons.future", "eval.cv_window")
 PRESENTATION = ("output.plots", "output.scene_figures", "data.workers", "train.num_workers")
 
 
@@ -132,6 +139,9 @@ def _validate(config: dict) -> None:
         value = get(config, dotted)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ConfigError(f"config: '{dotted}' must be a positive integer, got {value!r}")
+    if config["eval"]["cv_window"] < 2:
+        raise ConfigError(f"config: 'eval.cv_window' must be at least 2 observed steps, got {config['eval']['cv_window']}")
+    _validate_seeds(config)
     future = config["horizons"]["future"]
     for key in ("table", "it", "labels", "bank"):
         try:
@@ -146,6 +156,22 @@ def _validate(config: dict) -> None:
             config[section][key] = _expand(dotted, config[section][key])
     if not isinstance(config["name"], str) or not re.fullmatch(r"[A-Za-z0-9._-]+", config["name"]):
         raise ConfigError(f"config: 'name' must be letters, digits, '.', '_' or '-', got {config['name']!r}")
+
+
+def _validate_seeds(config: dict) -> None:
+    for dotted in ("seeds", "ablation.seeds"):
+        value = get(config, dotted)
+        if value is None:
+            continue
+        if (not isinstance(value, list) or not value or len(set(value)) != len(value)
+                or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in value)):
+            raise ConfigError(f"config: '{dotted}' must be a non-empty list of distinct non-negative integers, "
+                              f"got {value!r}")
+    seeds = config["seeds"] or [config["seed"]]
+    extra = sorted(set(config["ablation"]["seeds"] or []) - set(seeds))
+    if extra:
+        raise ConfigError(f"config: 'ablation.seeds' has {extra}, not in 'seeds' {seeds} (IR+ft, the control, "
+                          "runs under 'seeds' only)")
 
 
 def load_config(source: str | Path | dict | None = None, overrides: list[str] = ()) -> dict:

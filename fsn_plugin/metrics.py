@@ -268,3 +268,20 @@ class AdaptiveMetrics:
             out[key] = float(sum(m.sums[key][0] for m in self.bins.values()) / count) if count else None
         out["mean_horizon"] = (sum(h * float(m.count[0]) for h, m in self.bins.items()) / count) if count else None
         return out
+
+
+def agent_errors(pred: Tensor, gt: Tensor, horizons: Sequence[int], gt_valid: Tensor | None = None,
+                 probs: Tensor | None = None) -> dict[str, Tensor]:
+    """Per-agent twin of :class:`DisplacementMetrics`: ``{"minFDE", "minADE", "p_best"}``, each [N, H] float64.
+
+    Entry [n, h] is agent n's best-mode (by FDE) error at ``horizons[h]`` in metres, and that mode's
+    probability (NaN without ``probs``); NaN where the agent does not count at that horizon, so the mean of
+    the finite entries over the scored agents is DisplacementMetrics' value.
+    """
+    gt_valid = _check(pred, gt, gt_valid, horizons)
+    ade, fde, counts = _errors(pred, gt, gt_valid, horizons)
+    best = fde.argmin(1, keepdim=True)
+    out = {"minFDE": fde.gather(1, best).squeeze(1), "minADE": ade.gather(1, best).squeeze(1)}
+    out["p_best"] = (probs.detach().double().gather(1, best.squeeze(1)) if probs is not None
+                     else torch.full_like(out["minFDE"], float("nan")))
+    return {key: value.masked_fill(~counts, float("nan")) for key, value in out.items()}

@@ -165,3 +165,25 @@ def test_bad_input():
     holes[0, 3] = float("nan")
     with pytest.raises(ValueError, match="gt: NaN coordinates at valid steps"):
         displacement_metrics(torch.zeros(2, 1, T, 2), holes, [5])
+
+
+def test_agent_errors_average_to_the_accumulated_metrics():
+    from fsn_plugin.metrics import agent_errors
+
+    torch.manual_seed(3)
+    pred, gt = torch.randn(7, 3, 30, 2).cumsum(2), torch.randn(7, 30, 2).cumsum(1)
+    valid = torch.rand(7, 30) > 0.2
+    probs = torch.softmax(torch.randn(7, 3), 1)
+    scored = torch.tensor([1, 1, 0, 1, 1, 1, 0], dtype=torch.bool)
+    errors = agent_errors(pred, gt, [10, 30], valid, probs)
+    expected = displacement_metrics(pred, gt, [10, 30], valid, probs, scored)
+    for h_i, h in enumerate([10, 30]):
+        fde = errors["minFDE"][scored, h_i]
+        assert int(torch.isfinite(fde).sum()) == expected[h]["count"]
+        assert abs(float(fde.nanmean()) - expected[h]["minFDE"]) < 1e-9
+        assert abs(float(errors["minADE"][scored, h_i].nanmean()) - expected[h]["minADE"]) < 1e-9
+        brier = (fde + (1 - errors["p_best"][scored, h_i]).square()).nanmean()
+        assert abs(float(brier) - expected[h]["brier_minFDE"]) < 1e-9
+    # agent 0's error at 30 steps by hand: the mode closest to the truth at step 30, if that step is valid
+    by_hand = (pred[0, :, 29] - gt[0, 29]).norm(dim=-1).min()
+    assert torch.isnan(errors["minFDE"][0, 1]) if not valid[0, 29] else torch.isclose(errors["minFDE"][0, 1], by_hand.double())

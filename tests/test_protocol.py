@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -17,13 +18,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def tiny_config(data: Path, out: Path, name: str = "tiny", **extra) -> Path:
     config = {
-        "name": name, "seed": 0, "adapter": "example", "model": {"dim": 16, "heads": 2},
+        "name": name, "seed": 0, "seeds": [0, 1], "adapter": "example", "model": {"dim": 16, "heads": 2},
         "data": {"train": str(data / "train" / "data"), "val": str(data / "val" / "data"),
                  "map_dir": str(data / "map_files"), "workers": 1},
         "horizons": {"table": [10, 20, 30], "it": [10, 20, 30], "labels": [10, 20, 30], "bank": [10, 20, 30]},
         "train": {"epochs": 2, "batch_size": 16, "lr": 2e-3},
         "apm": {"epochs": 2}, "fsn": {"epochs": 2},
-        "ablation": {"scores": ["frechet", "fde"], "kl": [True, False]},
+        "ablation": {"scores": ["frechet", "fde"], "kl": [True, False], "seeds": [0]},
         "output": {"root": str(out), "plots": True, "scene_figures": 1},
     }
     for key, value in extra.items():
@@ -50,22 +51,36 @@ def finished(synthetic_data, tmp_path_factory):
 def test_a_run_writes_tables_metrics_plots_and_manifest(finished):
     run, stdout = finished
     assert "| IT |" in stdout and "| IR |" in stdout and "| FSN |" in stdout
-    for name in ("table1.md", "table1.csv", "table2.md", "table2.csv", "metrics.csv", "results.json",
-                 "manifest.json", "fde_vs_horizon.png", "apm_histogram.png", "scene_0.png", "labels.pt"):
+    for name in ("table1.md", "table1.csv", "table2.md", "table2.csv", "metrics.csv", "intervals.csv", "results.json",
+                 "per_agent.npz", "manifest.json", "fde_vs_horizon.png", "apm_confusion.png", "scene_0.png",
+                 "labels.pt"):
         assert (run / name).is_file(), name
     manifest = json.loads((run / "manifest.json").read_text())
     assert manifest["versions"]["torch"] and len(manifest["config_hash"]) == 16
     stages = manifest["stages"]
     assert all(entry["status"] == "done" for entry in stages.values())
-    assert {"data", "ir", "it10", "it20", "labels", "fsn_frechet_kl", "fsn_fde_kl", "fsn_nokl", "eval"} <= set(stages)
+    # IR+ft and the main score's rows (KL on and its KL-off twin) under both seeds, the other score's under seed 0
+    assert {"data", "ir", "it10", "it20", "labels", "irft_s0", "irft_s1", "fsn_frechet_kl_s0", "fsn_frechet_kl_s1",
+            "fsn_nokl_s0", "fsn_nokl_s1", "fsn_fde_kl_s0", "apm_frechet_nokl_s1", "apm_fde_nokl_s0", "eval"} <= set(stages)
+    assert not {"fsn_fde_kl_s1", "apm_fde_nokl_s1", "apm_fde_kl_s1"} & set(stages)
     assert "it30" not in stages  # IT at F is the IR training
     assert stages["data"]["records"]["train"] == {"read": 120, "kept": 120, "skipped": {}}
     table2 = (run / "table2.md").read_text()
     assert table2.count("| frechet |") == 2 and table2.count("| fde |") == 2
-    results = json.loads((run / "results.json").read_text())
+    table1 = (run / "table1.md").read_text()
+    assert "| IR+ft | 2 |" in table1 and " ± " in table1 and "| FSN − IR+ft, minFDE, 95% interval | 2 |" in table1
+    results = json.loads((run / "results.json").read_text())["summary"]
     # IT and IR at F are one model; FSN's fixed 30-step row is its own
     assert results["table1"]["IT"]["30"] == results["table1"]["IR"]["30"]
     assert results["table1"]["IR"]["10"]["count"] == 40  # one focal agent per val scene
+    assert results["table1"]["FSN"]["10"]["seeds"] == 2 and results["table2"]["fde_kl"]["fixed"]["seeds"] == 1
+    columns = np.load(run / "per_agent.npz")
+    focal = columns["focal"]
+    fde = columns["minFDE/IR+ft/s1"][focal, columns["horizons"].tolist().index(30)]
+    assert columns["sample"][focal].tolist() == list(range(40))  # one focal agent per val scene, in order
+    per_seed = [np.nanmean(columns[f"minFDE/IR+ft/s{s}"][focal, -1]) for s in (0, 1)]
+    assert results["table1"]["IR+ft"]["30"]["minFDE"][0] == pytest.approx(np.mean(per_seed))
+    assert np.isfinite(fde).all()
 
 
 def test_rerun_of_a_finished_run_does_nothing_and_another_config_is_refused(finished, synthetic_data):
@@ -87,7 +102,7 @@ def test_a_killed_run_resumes_to_the_same_numbers(finished, synthetic_data, tmp_
     deadline = time.time() + 240
     while time.time() < deadline:  # kill in the middle of the FSN training, after an epoch checkpoint
         try:
-            stage = json.loads(manifest.read_text())["stages"].get("fsn_frechet_kl", {})
+            stage = json.loads(manifest.read_text())["stages"].get("fsn_frechet_kl_s0", {})
         except (OSError, ValueError):
             stage = {}
         if stage.get("epochs_done") == 1:
@@ -95,12 +110,39 @@ def test_a_killed_run_resumes_to_the_same_numbers(finished, synthetic_data, tmp_
         time.sleep(0.05)
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
-    assert json.loads(manifest.read_text())["stages"]["fsn_frechet_kl"]["status"] == "running"
+    assert json.loads(manifest.read_text())["stages"]["fsn_frechet_kl_s0"]["status"] == "running"
     resumed = fsn("run", config, "--quiet")
     assert resumed.returncode == 0, resumed.stderr
     original = json.loads((run / "results.json").read_text())
     again = json.loads((tmp_path / "tiny" / "results.json").read_text())
-    assert again["table1"] == original["table1"] and again["adaptive"] == original["adaptive"]
+    assert again["summary"] == original["summary"]
+    assert np.array_equal(np.load(run / "per_agent.npz")["minFDE/FSN/frechet_kl/s0"],
+                          np.load(tmp_path / "tiny" / "per_agent.npz")["minFDE/FSN/frechet_kl/s0"], equal_nan=True)
+
+
+def test_fsn_eval_on_the_val_split_reproduces_the_runs_own_evaluation(finished, synthetic_data):
+    run, _ = finished
+    done = fsn("eval", run, "--data", synthetic_data / "val" / "data", "--map-dir", synthetic_data / "map_files",
+               "--name", "again", "--quiet")
+    assert done.returncode == 0, done.stderr
+    out = run / "eval-again"
+    for name in ("table1.md", "table2.md", "per_agent.npz", "results.json", "fde_vs_horizon.png", "scene_0.png"):
+        assert (out / name).is_file(), name
+    own, again = np.load(run / "per_agent.npz"), np.load(out / "per_agent.npz")
+    assert sorted(own.files) == sorted(again.files)
+    for name in own.files:
+        assert np.array_equal(own[name], again[name], equal_nan=True), name
+    own_results, new_results = (json.loads((d / "results.json").read_text()) for d in (run, out))
+    assert own_results["summary"] == new_results["summary"]
+    assert new_results["meta"]["split"] == "again"
+
+
+def test_fsn_eval_refuses_what_it_cannot_evaluate(finished, tmp_path, capsys):
+    run, _ = finished
+    assert main(["eval", str(tmp_path), "--data", str(tmp_path), "--map-dir", str(tmp_path)]) == 2
+    assert "no run here" in capsys.readouterr().err
+    assert main(["eval", str(run), "--data", str(tmp_path / "nothing"), "--map-dir", str(tmp_path)]) == 2
+    assert "--data" in capsys.readouterr().err
 
 
 def test_bad_input_is_one_line_and_exit_code_2(finished, synthetic_data, tmp_path, capsys):

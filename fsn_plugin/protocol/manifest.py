@@ -47,6 +47,19 @@ class Manifest:
                          "stages": {}}
             self.save()
 
+    @classmethod
+    def existing(cls, run_dir: Path) -> Manifest:
+        """The manifest of a run folder as it is (for evaluating a finished run; no config to compare)."""
+        manifest = cls.__new__(cls)
+        manifest.path = run_dir / "manifest.json"
+        try:
+            manifest.data = json.loads(manifest.path.read_text())
+        except OSError:
+            raise ConfigError(f"{run_dir}: no run here (no readable manifest.json)") from None
+        except ValueError:
+            raise ConfigError(f"{manifest.path}: unreadable manifest") from None
+        return manifest
+
     def save(self) -> None:
         atomic_write_json(self.path, self.data)
 

@@ -1,5 +1,5 @@
-"""Figures of a run (matplotlib, the ``plots`` extra): FDE against horizon, APM horizons against labels,
-and scene figures."""
+"""Figures of an evaluated run (matplotlib, the ``plots`` extra): FDE against horizon with the seeds' spread,
+the APM's confusion matrix against the labels, and scene figures with lanes, modes and chosen horizons."""
 from __future__ import annotations
 
 import io
@@ -13,6 +13,8 @@ import numpy as np  # noqa: E402
 
 from fsn_plugin.io import atomic_write_bytes  # noqa: E402
 
+STYLES = {"IT": "o-", "IR": "s-", "IR+ft": "d--", "FSN": "^-"}
+
 
 def _save(figure, path: Path) -> None:
     buffer = io.BytesIO()
@@ -21,45 +23,81 @@ def _save(figure, path: Path) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def write_plots(results: dict, main: str, run_dir: Path) -> None:
-    figure, axis = plt.subplots(figsize=(5, 3.5))
-    for label, key, style in (("IT", "IT", "o-"), ("IR", "IR", "s-"), ("FSN", f"FSN/{main}", "^-")):
-        horizons = sorted(results["table1"][key])
-        values = [results["table1"][key][h]["minFDE"] for h in horizons]
-        axis.plot(horizons, values, style, label=label)
-    axis.set(xlabel="horizon (steps)", ylabel="minFDE (m)", title="FDE against horizon")
-    axis.legend()
+def fde_vs_horizon(results: dict, path: Path) -> None:
+    """minFDE of IT, IR, IR+ft and FSN at each table horizon; bars: the std over seeds."""
+    table1, horizons = results["summary"]["table1"], results["meta"]["table_horizons"]
+    figure, axis = plt.subplots(figsize=(5.5, 3.8))
+    for label, style in STYLES.items():
+        if label not in table1:
+            continue
+        cells = [table1[label][h]["minFDE"] for h in horizons]
+        mean = [c[0] if c else np.nan for c in cells]
+        std = [c[1] if c and c[1] is not None else 0.0 for c in cells]
+        axis.errorbar(horizons, mean, yerr=std, fmt=style, capsize=3,
+                      label=f"{label} ({table1[label][horizons[0]]['seeds']} seeds)")
+    axis.set(xlabel="horizon (steps)", ylabel="minFDE (m)", title="FDE against horizon (bars: std over seeds)")
+    axis.legend(fontsize=8)
     axis.grid(alpha=0.3)
-    _save(figure, run_dir / "fde_vs_horizon.png")
+    _save(figure, path)
 
-    adaptive = results["adaptive"].get(f"{main}:{main.rsplit('_', 1)[0]}")
-    if adaptive and adaptive["apm_horizons"]:
-        chosen, truth = np.array(adaptive["apm_horizons"]), np.array(adaptive["label_horizons"])
-        values = sorted(set(chosen) | set(truth))
-        figure, axis = plt.subplots(figsize=(5, 3.5))
-        x = np.arange(len(values))
-        axis.bar(x - 0.2, [(truth == v).sum() for v in values], 0.4, label="labels")
-        axis.bar(x + 0.2, [(chosen == v).sum() for v in values], 0.4, label="APM")
-        axis.set_xticks(x, [str(v) for v in values])
-        axis.set(xlabel="horizon (steps)", ylabel="agents",
-                 title=f"APM horizons vs labels (accuracy {adaptive['apm_accuracy']:.2f})")
-        axis.legend()
-        _save(figure, run_dir / "apm_histogram.png")
 
-    for n, scene in enumerate(results["figures"]):
-        figure, axis = plt.subplots(figsize=(5, 5))
-        for i in range(len(scene["future"])):
-            focal = scene["focal"][i]
-            hist = np.array(scene["history"][i])[np.array(scene["history_valid"][i])] if scene["history"] else None
-            fut = np.array(scene["future"][i])[np.array(scene["valid"][i])]
-            if hist is not None and len(hist):
+def confusion(results: dict, path: Path) -> None:
+    """The main variant's APM horizons against the labels of the focal agents (all seeds)."""
+    adaptive = results["summary"]["table2"][results["meta"]["main"]]["adaptive"]
+    apm = adaptive.get("apm")
+    if not apm or not apm["confusion"]["horizons"]:
+        return
+    horizons, counts = apm["confusion"]["horizons"], np.array(apm["confusion"]["counts"])
+    figure, axis = plt.subplots(figsize=(4.8, 4.2))
+    axis.imshow(counts, cmap="Blues")
+    for (i, j), n in np.ndenumerate(counts):
+        axis.text(j, i, str(n), ha="center", va="center", fontsize=7,
+                  color="white" if n > counts.max() / 2 else "black")
+    ticks = range(len(horizons))
+    axis.set_xticks(ticks, [str(h) for h in horizons])
+    axis.set_yticks(ticks, [str(h) for h in horizons])
+    accuracy, chance = apm["focal"]["accuracy"], apm["focal"]["chance"]
+    axis.set(xlabel="APM horizon (steps)", ylabel="label horizon (steps)",
+             title=f"APM vs labels, focal agents\naccuracy {accuracy[0]:.2f}, chance (majority) {chance:.2f}")
+    _save(figure, path)
+
+
+def scene(figure_data: dict, title: str, path: Path) -> None:
+    """One scene: lanes (grey), every agent's history (green), truth (red), its K modes (blue, alpha by
+    probability), its chosen horizon as a label at the end of its most probable mode."""
+    figure, axis = plt.subplots(figsize=(6, 6))
+    for lane in figure_data.get("lanes") or []:
+        lane = np.array(lane)
+        axis.plot(lane[:, 0], lane[:, 1], color="0.8", lw=0.8, zorder=0)
+    colours = plt.get_cmap("viridis")
+    horizons = figure_data["horizon"]
+    top = max(horizons) if horizons else 1
+    for i in range(len(figure_data["future"])):
+        focal = figure_data["focal"][i]
+        if figure_data["history"]:
+            hist = np.array(figure_data["history"][i])[np.array(figure_data["history_valid"][i])]
+            if len(hist):
                 axis.plot(hist[:, 0], hist[:, 1], color="green", lw=2 if focal else 1)
-            if len(fut):
-                axis.plot(fut[:, 0], fut[:, 1], color="red", lw=2 if focal else 1)
-            for mode in np.array(scene["traj"][i]):
-                axis.plot(mode[:, 0], mode[:, 1], color="blue", lw=0.8 if focal else 0.4, alpha=0.8)
-            if focal and len(fut):
-                axis.annotate(f"f={scene['horizon'][i]}", fut[0], fontsize=8)
-        axis.set_aspect("equal")
-        axis.set(title=f"val scene {n}: history (green), truth (red), modes (blue)")
-        _save(figure, run_dir / f"scene_{n}.png")
+        fut = np.array(figure_data["future"][i])[np.array(figure_data["valid"][i])]
+        if len(fut):
+            axis.plot(fut[:, 0], fut[:, 1], color="red", lw=2 if focal else 1)
+        probs = np.array(figure_data["probs"][i])
+        modes = np.array(figure_data["traj"][i])[:, : horizons[i]]
+        for mode, p in zip(modes, probs):
+            axis.plot(mode[:, 0], mode[:, 1], color="blue", lw=0.6 + 2.4 * p, alpha=0.25 + 0.75 * p / probs.max())
+        end = modes[probs.argmax(), -1]
+        if np.isfinite(end).all():
+            axis.annotate(f"{horizons[i]}", end, fontsize=7 if not focal else 9, weight="bold" if focal else None,
+                          color=colours(horizons[i] / top))
+    axis.set_aspect("equal")
+    axis.set(title=title)
+    _save(figure, path)
+
+
+def write_plots(results: dict, out_dir: Path) -> None:
+    fde_vs_horizon(results, out_dir / "fde_vs_horizon.png")
+    confusion(results, out_dir / "apm_confusion.png")
+    for n, data in enumerate(results["figures"]):
+        lanes = "lanes (grey), " if data.get("lanes") else ""
+        scene(data, f"scene {n}: {lanes}history (green), truth (red), modes (blue, by probability),\n"
+              "number: the agent's chosen horizon (steps)", out_dir / f"scene_{n}.png")

@@ -1,10 +1,11 @@
-"""Tables (Markdown and CSV), the metrics CSV and the figures of a finished protocol run.
+"""Tables (Markdown and CSV), the metrics CSV and the figures of an evaluated run.
 
-``results.json`` (written by the eval stage) holds:
-    table1[method][h]   metrics of IT, IR and each FSN variant (``FSN/<score>_<kl|nokl>``) at horizon h
-    adaptive[key]       each variant's adaptive mode (``<variant>:<score>``): metrics at the chosen
-                        horizons, mean horizon, APM accuracy against the val labels, the horizons chosen
-    figures             a few val scenes (history, ground truth, modes, chosen horizons)
+``results.json`` (written by an evaluation) holds:
+    meta        what was evaluated: ``table1`` [[row label, model], ...] in table order, ``control`` (IR+ft), ``variants``
+                {variant: {"score", "kl", "model"}}, ``main``, seeds, labels source, CV window, split, ...
+    summary     :func:`fsn_plugin.protocol.summary.summarize` of the per-agent columns (``per_agent.npz``):
+                cells are [mean, std over seeds]; intervals are paired bootstrap 95% intervals
+    figures     a few scenes (lanes, history, truth, modes with probabilities, every agent's chosen horizon)
 """
 from __future__ import annotations
 
@@ -15,55 +16,121 @@ from pathlib import Path
 from typing import Callable
 
 from fsn_plugin.io import atomic_write_text
+from fsn_plugin.protocol import paper
 
 
 def load_results(path: Path) -> dict:
     """``results.json`` with its horizon keys turned back into ints."""
     results = json.loads(Path(path).read_text())
-    results["table1"] = {m: {int(h): v for h, v in rows.items()} for m, rows in results["table1"].items()}
+    summary = results["summary"]
+    summary["table1"] = {row: {int(h): c for h, c in cells.items()} for row, cells in summary["table1"].items()}
+    summary["fsn_minus_control"] = {v: {int(h): c for h, c in cells.items()}
+                                    for v, cells in summary["fsn_minus_control"].items()}
     return results
 
 
-def _cell(metrics: dict | None) -> str:
-    if not metrics or not metrics.get("count"):
+def _pm(value: list | None, digits: int = 3) -> str:
+    """``[mean, std]`` -> 'mean ± std' ('mean' for one seed, '-' for none)."""
+    if value is None:
         return "-"
-    return f"{metrics['minFDE']:.4f}/{metrics['minADE']:.4f}/{metrics['MR']:.4f}"
+    mean, std = value
+    return f"{mean:.{digits}f}" if std is None else f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
-def table1(results: dict, main: str) -> tuple[str, list[list]]:
-    """Table 1: IT, IR and FSN at every table horizon, cells FDE/ADE/MR (Markdown, CSV rows)."""
-    methods = [("IT", "IT"), ("IR", "IR"), ("FSN", f"FSN/{main}"), ("CV (reference)", "CV")]
-    horizons = sorted(results["table1"]["IR"])
-    lines = ["| Method | " + " | ".join(f"{h} steps" for h in horizons) + " |",
-             "|---" * (len(horizons) + 1) + "|"]
-    rows = [["method", "horizon", "count", "minFDE", "minADE", "MR"]]
-    for label, key in methods:
-        cells = results["table1"].get(key)
-        if cells is None or not any(c["count"] for c in cells.values()):
-            continue
-        lines.append(f"| {label} | " + " | ".join(_cell(cells[h]) for h in horizons) + " |")
-        rows.extend([label, h, cells[h]["count"], cells[h]["minFDE"], cells[h]["minADE"], cells[h]["MR"]]
-                    for h in horizons)
+def _cell(cell: dict | None) -> str:
+    if not cell or not cell["count"]:
+        return "-"
+    return " / ".join(_pm(cell[key]) for key in ("minFDE", "minADE", "MR"))
+
+
+def _interval(interval: dict) -> str:
+    """'-0.123 [-0.200, -0.050]*' (* where the 95% interval excludes 0)."""
+    if interval["agents"] == 0:
+        return "-"
+    mark = "*" if interval["excludes_zero"] else ""
+    return f"{interval['mean']:+.3f} [{interval['low']:+.3f}, {interval['high']:+.3f}]{mark}"
+
+
+def _seeds(n: int) -> str:
+    return f"{n} seed{'s' if n != 1 else ''}"
+
+
+def table1(results: dict) -> tuple[str, list[list]]:
+    """Table 1 with the FSN − IR+ft intervals per horizon (Markdown, CSV rows)."""
+    summary, meta = results["summary"], results["meta"]
+    horizons = [h for h in sorted(summary["table1"][meta["control_label"]]) if h in meta["table_horizons"]]
+    header = "| Method | seeds | " + " | ".join(f"{h} steps" for h in horizons) + " |"
+    lines = [header, "|---" * (len(horizons) + 2) + "|"]
+    rows = [["method", "seeds", "horizon", "count", "minFDE", "minFDE_std", "minADE", "minADE_std", "MR", "MR_std"]]
+    for label, _ in meta["table1"]:
+        cells = summary["table1"][label]
+        seeds = cells[horizons[0]]["seeds"]
+        lines.append(f"| {label} | {seeds} | " + " | ".join(_cell(cells[h]) for h in horizons) + " |")
+        for h in horizons:
+            c = cells[h]
+            rows.append([label, seeds, h, c["count"]] + [x for key in ("minFDE", "minADE", "MR")
+                                                        for x in (c[key] or [None, None])])
+    main = summary["fsn_minus_control"][meta["main"]]
+    lines.append(f"| FSN − IR+ft, minFDE, 95% interval | {main[horizons[0]]['seeds']} | "
+                 + " | ".join(_interval(main[h]) for h in horizons) + " |")
     return "\n".join(lines), rows
 
 
-def table2(results: dict, future: int) -> tuple[str, list[list]]:
-    """Table 2: score x KL, FSN at F fixed steps and in adaptive mode (Markdown, CSV rows)."""
-    lines = [f"| Score | KL | FDE@{future} | ADE@{future} | MR@{future} | adaptive FDE | adaptive ADE | "
-             "mean horizon | APM accuracy |", "|---|---|---|---|---|---|---|---|---|"]
-    rows = [["score", "kl", "minFDE", "minADE", "MR", "adaptive_minFDE", "adaptive_minADE", "mean_horizon",
-             "apm_accuracy"]]
-    fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
-    for key, adaptive in results["adaptive"].items():
-        variant, score = key.split(":")
-        fixed = results["table1"][f"FSN/{variant}"].get(future)
-        kl = variant.endswith("_kl")
-        lines.append(f"| {score} | {'on' if kl else 'off'} | " + " | ".join(
-            fmt(fixed[k]) for k in ("minFDE", "minADE", "MR")) + " | " + " | ".join(
-            fmt(adaptive[k]) for k in ("minFDE", "minADE", "mean_horizon", "apm_accuracy")) + " |")
-        rows.append([score, kl, fixed["minFDE"], fixed["minADE"], fixed["MR"], adaptive["minFDE"],
-                     adaptive["minADE"], adaptive["mean_horizon"], adaptive["apm_accuracy"]])
+def intervals(results: dict) -> tuple[str, list[list]]:
+    """Every FSN variant's minFDE difference to IR+ft per horizon (Markdown, CSV rows)."""
+    summary, meta = results["summary"], results["meta"]
+    horizons = meta["table_horizons"]
+    lines = ["| Variant − IR+ft (minFDE, m) | seeds | " + " | ".join(f"{h} steps" for h in horizons) + " |",
+             "|---" * (len(horizons) + 2) + "|"]
+    rows = [["variant", "seeds", "horizon", "agents", "mean", "low", "high", "excludes_zero"]]
+    for variant, by_h in summary["fsn_minus_control"].items():
+        lines.append(f"| {variant} | {by_h[horizons[0]]['seeds']} | " + " | ".join(_interval(by_h[h]) for h in horizons)
+                     + " |")
+        rows.extend([variant, by_h[h]["seeds"], h, by_h[h]["agents"], by_h[h]["mean"], by_h[h]["low"], by_h[h]["high"],
+                     by_h[h]["excludes_zero"]] for h in horizons)
     return "\n".join(lines), rows
+
+
+def table2(results: dict) -> tuple[str, list[list]]:
+    """Table 2: score x KL at F fixed steps and in adaptive mode, against IR+ft (Markdown, CSV rows)."""
+    summary, future = results["summary"], results["meta"]["future"]
+    lines = [f"| Score | KL | seeds | FDE@{future} | ADE@{future} | MR@{future} | FDE@{future} − IR+ft | "
+             "adaptive FDE | IR+ft at the same horizons | adaptive − IR+ft | mean horizon | "
+             "APM accuracy (focal) | chance (focal) | APM accuracy (all) | chance (all) |",
+             "|---" * 15 + "|"]
+    rows = [["score", "kl", "seeds", "minFDE", "minADE", "MR", "minFDE_minus_control", "adaptive_minFDE",
+             "control_minFDE_same_horizons", "adaptive_minus_control", "mean_horizon", "apm_accuracy_focal",
+             "chance_focal", "apm_accuracy_all", "chance_all"]]
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    for variant, entry in summary["table2"].items():
+        fixed, adaptive = entry["fixed"], entry["adaptive"]
+        apm = adaptive.get("apm") or {"focal": {"accuracy": None, "chance": None}, "all": {"accuracy": None, "chance": None}}
+        diff = summary["fsn_minus_control"][variant][future]
+        lines.append(f"| {entry['score']} | {'on' if entry['kl'] else 'off'} | {fixed['seeds']} | "
+                     + " | ".join(_pm(fixed[k]) for k in ("minFDE", "minADE", "MR")) + f" | {_interval(diff)} | "
+                     f"{_pm(adaptive['minFDE'])} | {_pm(adaptive['control_minFDE'])} | "
+                     f"{_interval(adaptive['vs_control_same_horizons'])} | {_pm(adaptive['mean_horizon'], 2)} | "
+                     f"{_pm(apm['focal']['accuracy'])} | {fmt(apm['focal']['chance'])} | "
+                     f"{_pm(apm['all']['accuracy'])} | {fmt(apm['all']['chance'])} |")
+        first = lambda v: None if v is None else v[0]  # noqa: E731
+        rows.append([entry["score"], entry["kl"], fixed["seeds"], first(fixed["minFDE"]), first(fixed["minADE"]),
+                     first(fixed["MR"]), diff["mean"], first(adaptive["minFDE"]), first(adaptive["control_minFDE"]),
+                     adaptive["vs_control_same_horizons"]["mean"], first(adaptive["mean_horizon"]),
+                     first(apm["focal"]["accuracy"]), apm["focal"]["chance"], first(apm["all"]["accuracy"]),
+                     apm["all"]["chance"]])
+    return "\n".join(lines), rows
+
+
+def labels_markdown(results: dict) -> str:
+    """Label histograms split into full-future and censored agents (train from the labels stage, this split)."""
+    lines = []
+    for split, by_score in (("train", results.get("labels_train") or {}), (results["meta"]["split"],
+                                                                          results["summary"]["labels"])):
+        for score, parts in by_score.items():
+            for part, histogram in parts.items():
+                lines.append(f"- {split}, {score}, {part.replace('_', ' ')}: " +
+                             ", ".join(f"{k}: {v}" for k, v in histogram.items()))
+    return "\n".join(lines)
 
 
 def _csv(rows: list[list]) -> str:
@@ -73,33 +140,47 @@ def _csv(rows: list[list]) -> str:
 
 
 def metrics_rows(results: dict) -> list[list]:
-    """Every metric of every method and horizon, long format."""
-    keys = ("count", "minADE", "minFDE", "MR", "brier_minFDE")
-    rows = [["method", "horizon", *keys]]
-    for method, by_h in results["table1"].items():
-        rows.extend([method, h, *(metrics.get(k) for k in keys)] for h, metrics in sorted(by_h.items()))
-    for key, adaptive in results["adaptive"].items():
-        rows.append([f"FSN-adaptive/{key}", "chosen", *(adaptive.get(k) for k in keys)])
+    """Every metric of every Table 1 row and horizon (mean and std over seeds), long format."""
+    keys = ("minADE", "minFDE", "MR", "brier_minFDE")
+    rows = [["method", "horizon", "count", "seeds", *(f"{k}{s}" for k in keys for s in ("", "_std"))]]
+    for method, by_h in results["summary"]["table1"].items():
+        for h, cell in sorted(by_h.items()):
+            rows.append([method, h, cell["count"], cell["seeds"], *(x for k in keys for x in (cell[k] or [None, None]))])
     return rows
 
 
-def write_all(results: dict, config: dict, run_dir: Path, manifest, log: Callable[[str], None] = print) -> None:
-    """Write tables, metrics and figures into ``run_dir``."""
-    main = f"{config['labels']['score']}_kl"
-    t1, t1_rows = table1(results, main)
-    t2, t2_rows = table2(results, config["horizons"]["future"])
-    source = f"labels from {results['labels_source'].upper()} predictions; cells minFDE/minADE/MR (m)"
-    atomic_write_text(run_dir / "table1.md", f"# Table 1 ({config['name']})\n\n{source}\n\n{t1}\n")
-    atomic_write_text(run_dir / "table2.md", f"# Table 2 ({config['name']})\n\n{source}\n\n{t2}\n")
-    atomic_write_text(run_dir / "table1.csv", _csv(t1_rows))
-    atomic_write_text(run_dir / "table2.csv", _csv(t2_rows))
-    atomic_write_text(run_dir / "metrics.csv", _csv(metrics_rows(results)))
-    if config["output"]["plots"]:
+def _header(results: dict) -> str:
+    meta = results["meta"]
+    return (f"split `{meta['split']}`; labels from {meta['labels_source'].upper()} predictions; "
+            f"cells minFDE / minADE / MR in m, mean ± std over seeds where a row has several; IR+ft is the IR "
+            f"model fine-tuned with FSN's schedule and the backbone's own loss; intervals are paired bootstrap "
+            f"95% intervals over agents and seeds, * where they exclude 0; CV continues the mean velocity of the "
+            f"last {meta['cv_window']} observations")
+
+
+def write_all(results: dict, name: str, out_dir: Path, plots_on: bool, manifest=None,
+              log: Callable[[str], None] = print) -> None:
+    """Write tables, metrics and figures into ``out_dir``; list them in ``manifest`` if given."""
+    t1, t1_rows = table1(results)
+    t2, t2_rows = table2(results)
+    ci, ci_rows = intervals(results)
+    header = _header(results)
+    quoted = paper.markdown(results["meta"]["adapter"])
+    atomic_write_text(out_dir / "table1.md", f"# Table 1 ({name})\n\n{header}\n\n{t1}\n\n{ci}\n"
+                      + (f"\n{quoted}\n" if quoted else ""))
+    atomic_write_text(out_dir / "table2.md", f"# Table 2 ({name})\n\n{header}\n\n{t2}\n\nLabels:\n\n"
+                      f"{labels_markdown(results)}\n")
+    atomic_write_text(out_dir / "table1.csv", _csv(t1_rows))
+    atomic_write_text(out_dir / "table2.csv", _csv(t2_rows))
+    atomic_write_text(out_dir / "intervals.csv", _csv(ci_rows))
+    atomic_write_text(out_dir / "metrics.csv", _csv(metrics_rows(results)))
+    if plots_on:
         try:
             from fsn_plugin.protocol import plots
         except ImportError:
             log("plots skipped: matplotlib is not installed (pip install 'fsn-plugin[plots]')")
         else:
-            plots.write_plots(results, main, run_dir)
-    manifest.data["outputs"] = sorted(p.name for p in run_dir.iterdir() if p.is_file())
-    manifest.save()
+            plots.write_plots(results, out_dir)
+    if manifest is not None:
+        manifest.data["outputs"] = sorted(p.name for p in out_dir.iterdir() if p.is_file())
+        manifest.save()

@@ -3,11 +3,17 @@
     data              scene caches of the train and val splits
     ir                the backbone trained once at F (IR; also IT at F, which is the same procedure)
     it<f>             the backbone trained at each other fixed horizon f of ``horizons.it`` (IT)
-    labels            horizon labels of every train and val agent, per score, from IT (or IR) predictions
+    label_bank        (``labels.source: bank``) one sub-decoder per horizon trained on the frozen IR encoder
+    labels            horizon labels of every train and val agent, per score, from IT, IR or bank predictions
     apm_<score>       the pre-trained APM: trained on the frozen IR encoder's latents
-    fsn_<variant>     FSN (the IR model + bank + APM) trained, one per Table 2 variant (score x KL)
-    apm_<variant>_<s> the variant's APM, refit on its final frozen encoder, plugged in for inference
-    eval              Table 1, Table 2 and the adaptive-mode metrics on the val split
+    irft_s<seed>      IR+ft, the control: the IR model fine-tuned with FSN's schedule and its own loss only
+    fsn_<train>_s<seed> FSN (the IR model + bank + APM) trained, one per Table 2 variant (score x KL)
+    apm_<variant>_s<seed> the variant's APM, refit on its final frozen encoder (``apm.refit``)
+    eval              per-agent errors of every model on the val split (per_agent.npz), Table 1, Table 2
+
+Seeds: IR, IT, the labels and the pre-trained APMs train once (``seed``). IR+ft and the main score's FSN
+rows (Table 1's FSN and its KL-off twin) repeat under each of ``seeds``; the other scores' rows under
+``ablation.seeds``. Under one seed IR+ft and every FSN model see the train split in the same order.
 
 Each stage records its status in ``manifest.json``; a rerun of the same command skips finished stages
 and resumes an interrupted training from its last epoch checkpoint, so it ends with the same numbers.
@@ -19,6 +25,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
@@ -28,15 +35,16 @@ from fsn_plugin.config import ConfigError
 from fsn_plugin.data.cache import SceneCache, make_reader, prepare
 from fsn_plugin.horizons import round_up
 from fsn_plugin.io import atomic_torch_save, atomic_write_json, load_checkpoint
-from fsn_plugin.metrics import AdaptiveMetrics, DisplacementMetrics
 from fsn_plugin.nn import APMHead
 from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager
+from fsn_plugin.protocol.evaluate import Evaluated, evaluate, write_columns
+from fsn_plugin.protocol.frames import fit_frame
 from fsn_plugin.protocol.manifest import Manifest
 from fsn_plugin.protocol.training import fit, load_trained, stage_seed
 from fsn_plugin.backbone import BackboneView
 from fsn_plugin.retrofit import FlexiSteps, FSNModel
 from fsn_plugin.score.scores import horizon_labels, horizon_scores
-from fsn_plugin.types import move_batch
+from fsn_plugin.types import Prediction, move_batch
 
 Labels = list[torch.Tensor]  # one [n_i] long tensor per sample: label horizon per agent, -1 for none
 
@@ -68,6 +76,24 @@ class Protocol:
     """One run of the protocol for a resolved config (see :func:`fsn_plugin.config.load_config`)."""
 
     def __init__(self, config: dict, quiet: bool = False) -> None:
+        self._setup(config, quiet, Path(config["output"]["root"]) / config["name"])
+        self.read_only = False  # a finished run reopened for evaluation trains nothing
+        self._check_data_paths()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.manifest = Manifest(self.run_dir, config)
+
+    @classmethod
+    def finished(cls, run_dir: Path, quiet: bool = False, device: str | None = None) -> Protocol:
+        """A finished run reopened from its manifest (its own config; the train split need not exist)."""
+        manifest = Manifest.existing(Path(run_dir))
+        config = copy.deepcopy(manifest.data["config"])
+        config["device"] = device or config["device"]
+        protocol = cls.__new__(cls)
+        protocol._setup(config, quiet, Path(run_dir))
+        protocol.manifest, protocol.read_only = manifest, True
+        return protocol
+
+    def _setup(self, config: dict, quiet: bool, run_dir: Path) -> None:
         self.cfg, self.quiet = config, quiet
         self.manager = AdapterManager(config["adapter"], required=RETROFIT_HOOKS + PROTOCOL_HOOKS)
         defaults = self.manager.hook.fsn_model_options()
@@ -79,11 +105,10 @@ class Protocol:
         self.device = torch.device(config["device"])
         self.F = config["horizons"]["future"]
         self.seed = config["seed"]
-        self.run_dir = Path(config["output"]["root"]) / config["name"]
+        self.seeds = config["seeds"] or [config["seed"]]
+        self.ablation_seeds = config["ablation"]["seeds"] or self.seeds
+        self.run_dir = run_dir
         self.ckpt = self.run_dir / "checkpoints"
-        self._check_data_paths()
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.manifest = Manifest(self.run_dir, config)
         self._latents: dict[int, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ helpers
@@ -104,6 +129,9 @@ class Protocol:
         """Run ``work`` unless the manifest says ``name`` is done; record its time and status."""
         if self.manifest.done(name):
             return
+        if self.read_only:
+            raise ConfigError(f"{self.run_dir}: stage {name!r} has not run here (a run of an older version or "
+                              "an unfinished one); finish it with fsn run first")
         self.log(f"== {name}")
         began = time.perf_counter()
         self.manifest.start(name)
@@ -125,13 +153,13 @@ class Protocol:
                           collate_fn=collate, num_workers=self.cfg["train"]["num_workers"])
 
     def _fit(self, name: str, modules: list[torch.nn.Module], step: Callable, batches: Callable, epochs: int,
-             lr: float, grad_clip: float | None) -> None:
+             lr: float, grad_clip: float | None, seed: int | None = None) -> None:
         path = self.ckpt / f"{name}.pt"
 
         def work():
             history = fit(name, modules, step, batches, epochs=epochs, lr=lr,
                           weight_decay=self.cfg["train"]["weight_decay"], grad_clip=grad_clip, checkpoint=path,
-                          seed=self.seed, progress=not self.quiet, log=self.log,
+                          seed=self.seed if seed is None else seed, progress=not self.quiet, log=self.log,
                           on_epoch=lambda e, record: self.manifest.progress(name, epochs_done=e + 1))
             return {"checkpoint": str(path.relative_to(self.run_dir)), "final": history[-1]}
 
@@ -158,9 +186,11 @@ class Protocol:
             return {"records": records}
 
         self._stage("data", work)
+        self.train, self.val = self._samples(cache / "train"), self._samples(cache / "val")
+
+    def _samples(self, cache_dir: Path) -> SampleSet:
         transform = lambda scene: self.manager.hook.fsn_transform(scene=scene, options=self.options)  # noqa: E731
-        self.train = SampleSet(SceneCache(cache / "train"), transform, data["in_memory"], not self.quiet)
-        self.val = SampleSet(SceneCache(cache / "val"), transform, data["in_memory"], not self.quiet)
+        return SampleSet(SceneCache(cache_dir), transform, self.cfg["data"]["in_memory"], not self.quiet)
 
     def stage_backbone(self, name: str, horizon: int) -> BackboneView:
         """The backbone trained at ``horizon`` with its own loss: the IR model or one IT model."""
@@ -182,67 +212,122 @@ class Protocol:
         for batch, _, index in self._loader(samples, self.cfg["eval"]["batch_size"]):
             yield move_batch(batch, self.device), index
 
-    def _label_sources(self, it: dict[int, BackboneView], ir: BackboneView) -> dict[int, BackboneView]:
-        """The backbone whose prediction, cut to f, is scored at each label horizon f."""
-        if self.cfg["labels"]["source"] == "ir":
-            return {f: ir for f in self.cfg["horizons"]["labels"]}
-        return {f: it[int(round_up(torch.tensor([f]), sorted(it))[0])] for f in self.cfg["horizons"]["labels"]}
+    def _label_predictions(self, it: dict[int, BackboneView], ir: BackboneView,
+                           bank: FSNModel | None) -> Callable[[object], dict[int, Prediction]]:
+        """``predict(batch) -> {f: prediction scored at label horizon f}`` for ``labels.source``.
 
-    def stage_labels(self, it: dict[int, BackboneView], ir: BackboneView) -> dict[str, dict[str, Labels]]:
-        """``labels[score][split]``: every agent's best horizon (Eq. 8) for each score of the ablation.
-
-        With ``labels.source: it`` the prediction at horizon f comes from the IT model of the smallest IT
-        horizon >= f (cut to f); with ``ir`` from the IR model cut to f (one Fréchet DP for all f).
-        Predictions are scored batch by batch and never kept.
+        ``it``: the IT model of the smallest IT horizon >= f (cut to f); ``ir``: the IR model cut to f;
+        ``bank``: the label bank's sub-decoder for f on the frozen IR encoder.
         """
-        path = self.run_dir / "labels.pt"
+        horizons, source = self.cfg["horizons"]["labels"], self.cfg["labels"]["source"]
+        if source == "bank":
+            def from_bank(batch):
+                latent, call = bank.fsn.backbone.encode(batch)
+                return {f: bank.fsn.decode(batch, latent, call, f).prediction for f in horizons}
+            return from_bank
+        models = {f: ir if source == "ir" else it[int(round_up(torch.tensor([f]), sorted(it))[0])] for f in horizons}
+
+        def from_backbones(batch):
+            runs = {id(m): m.backbone_prediction(batch) for m in models.values()}
+            return {f: runs[id(m)] for f, m in models.items()}
+        return from_backbones
+
+    def _label_split(self, samples: SampleSet, predict: Callable, targets: Callable) -> tuple[dict[str, Labels], Labels]:
+        """Every agent's label per score (Eq. 8) and whether its ground truth covers all F steps, per sample.
+
+        Each prediction is scored with its own mode probabilities (``labels.reduction: top1``); horizons
+        served by one prediction are scored in one call (one Fréchet DP for all of them).
+        """
         horizons, cfg = self.cfg["horizons"]["labels"], self.cfg["labels"]
-        scores = sorted(set(self.cfg["ablation"]["scores"]) | {cfg["score"]})
-        sources = self._label_sources(it, ir)
+        scores = self._scores()
+        per_score = {score: [None] * len(samples) for score in scores}
+        full: Labels = [None] * len(samples)
+        for batch, index in self._batches(samples):
+            target = targets(batch)
+            pred = predict(batch)
+            groups: dict[int, list[int]] = {}
+            for f in horizons:
+                groups.setdefault(id(pred[f]), []).append(f)
+            sizes = torch.bincount(target.scene.cpu(), minlength=len(index)).tolist()
+            for i, part in zip(index, target.valid.all(1).cpu().split(sizes)):
+                full[i] = part
+            for score in scores:
+                columns = {}
+                for group in groups.values():
+                    p = pred[group[0]]
+                    q = horizon_scores(p.traj, target.future, group, gt_mask=target.valid, score=score,
+                                       reduction=cfg["reduction"], probs=p.probs)
+                    columns.update({f: q[:, j] for j, f in enumerate(group)})
+                q = torch.stack([columns[f] for f in horizons], 1)
+                for i, part in zip(index, horizon_labels(q, horizons).cpu().split(sizes)):
+                    per_score[score][i] = part
+        return per_score, full
+
+    def _scores(self) -> list[str]:
+        return sorted(set(self.cfg["ablation"]["scores"]) | {self.cfg["labels"]["score"]})
+
+    def stage_label_bank(self, ir: BackboneView) -> FSNModel:
+        """``labels.source: bank``: one sub-decoder per horizon trained on the frozen IR encoder (own loss)."""
+        cfg, train = self.cfg["fsn"], self.cfg["train"]
+        torch.manual_seed(stage_seed(self.seed, "label_bank"))
+        bank = self._flexisteps(ir)
+        bank.backbone.requires_grad_(False)
+
+        def step(item):
+            return bank(move_batch(item[0], self.device), labels=None, mode="loss", route="all", lambda_kl=0.0,
+                        temperature=cfg["temperature"])
+
+        self._fit("label_bank", [bank.backbone, bank.fsn], step,
+                  lambda e: self._loader(self.train, train["batch_size"], stage_seed(self.seed, "label_bank", e)),
+                  cfg["epochs"], cfg["lr"] or train["lr"], train["grad_clip"])
+        return bank
+
+    def stage_labels(self, predict: Callable, targets: Callable) -> dict[str, dict[str, Labels]]:
+        """``labels[score][split]``: every agent's best horizon (Eq. 8) for each score of the ablation, from
+        the predictions of ``predict`` (:meth:`_label_predictions`);
+        ``labels["full_future"][split]``: whether each agent's ground truth covers all F steps.
+
+        Predictions are scored batch by batch and never kept; the manifest records the label histograms
+        split into full-future and censored agents (a track that ends early bounds its label from above).
+        """
+        from fsn_plugin.protocol.summary import label_split
+
+        path = self.run_dir / "labels.pt"
+        horizons, scores = self.cfg["horizons"]["labels"], self._scores()
 
         @torch.no_grad()
         def work():
             saved, histogram = {}, {}
             for split, samples in (("train", self.train), ("val", self.val)):
-                per_score = {score: [None] * len(samples) for score in scores}
-                for batch, index in self._batches(samples):
-                    target = ir.targets(batch)
-                    runs = {id(a): a.backbone_prediction(batch) for a in sources.values()}
-                    pred = {f: runs[id(a)] for f, a in sources.items()}
-                    traj = pred[horizons[0]].traj if cfg["source"] == "ir" else {f: p.traj for f, p in pred.items()}
-                    sizes = torch.bincount(target.scene.cpu(), minlength=len(index)).tolist()
-                    for score in scores:
-                        q = horizon_scores(traj, target.future, horizons, gt_mask=target.valid, score=score,
-                                           reduction=cfg["reduction"], probs=pred[horizons[-1]].probs)
-                        for i, part in zip(index, horizon_labels(q, horizons).cpu().split(sizes)):
-                            per_score[score][i] = part
+                per_score, full = self._label_split(samples, predict, targets)
+                saved[f"sizes/{split}"] = torch.tensor([len(t) for t in full])
+                saved[f"full_future/{split}"] = torch.cat(full)
                 for score in scores:
-                    flat = torch.cat(per_score[score])
-                    saved[f"{score}/{split}"] = flat
-                    saved[f"sizes/{split}"] = torch.tensor([len(t) for t in per_score[score]])
-                    histogram[f"{score}/{split}"] = {str(f): int((flat == f).sum()) for f in horizons} | \
-                        {"none": int((flat < 0).sum())}
+                    saved[f"{score}/{split}"] = torch.cat(per_score[score])
+                    histogram[f"{score}/{split}"] = label_split(saved[f"{score}/{split}"].numpy(),
+                                                                saved[f"full_future/{split}"].numpy(), horizons)
             atomic_torch_save(saved, path)
-            return {"source": cfg["source"], "histogram": histogram}
+            return {"source": self.cfg["labels"]["source"], "histogram": histogram}
 
         self._stage("labels", work)
         saved = load_checkpoint(path)
-        return {score: {split: list(saved[f"{score}/{split}"].split(saved[f"sizes/{split}"].tolist()))
-                        for split in ("train", "val")} for score in scores}
+        return {key: {split: list(saved[f"{key}/{split}"].split(saved[f"sizes/{split}"].tolist()))
+                      for split in ("train", "val")} for key in [*scores, "full_future"]}
 
     def _flexisteps(self, ir: BackboneView) -> FSNModel:
-        """A fresh FSN model: a copy of the IR backbone with an APM and a warm-started bank attached.
+        """A fresh FSN model: a copy of the IR backbone with an APM and a bank attached; the bank is a copy
+        of the trained decoder per horizon when ``fsn.warm_start`` (else freshly initialised).
 
         The copy's own decoder is frozen: the bank replaces it, so it would get no gradient.
         """
         model = copy.deepcopy(ir.model)
         fsn = FlexiSteps(model, self.manager.adapter, self.cfg["horizons"]["labels"], self.cfg["horizons"]["bank"],
                          apm_hidden=self.cfg["apm"]["hidden"]).to(self.device)
-        fsn.warm_start_bank()
-        fsn.backbone.decoder.requires_grad_(False)
+        if self.cfg["fsn"]["warm_start"]:
+            fsn.warm_start_bank()
         return FSNModel(model, fsn)
 
-    def stage_apm(self, name: str, view: BackboneView, apm: APMHead, labels: Labels) -> None:
+    def stage_apm(self, name: str, view: BackboneView, apm: APMHead, labels: Labels, seed: int | None = None) -> None:
         """Train ``apm`` on the frozen latents of ``view``'s encoder over the train split (Eqs. 11-14)."""
         cfg = self.cfg["apm"]
         dataset = None
@@ -251,10 +336,10 @@ class Protocol:
             nonlocal dataset
             if dataset is None:  # encoded only when this stage trains, once per encoder
                 dataset = torch.utils.data.TensorDataset(self._train_latents(view), torch.cat(labels).to(self.device))
-            generator = torch.Generator().manual_seed(stage_seed(self.seed, name, epoch))
+            generator = torch.Generator().manual_seed(stage_seed(self.seed if seed is None else seed, name, epoch))
             return DataLoader(dataset, batch_size=cfg["batch_size"], shuffle=True, generator=generator)
 
-        self._fit(name, [apm], lambda b: apm.loss(apm(b[0]), b[1]), batches, cfg["epochs"], cfg["lr"], None)
+        self._fit(name, [apm], lambda b: apm.loss(apm(b[0]), b[1]), batches, cfg["epochs"], cfg["lr"], None, seed=seed)
 
     @torch.no_grad()
     def _train_latents(self, view: BackboneView) -> torch.Tensor:
@@ -265,127 +350,245 @@ class Protocol:
             self._latents[key] = torch.cat([view.encode(batch)[0] for batch, _ in self._batches(self.train)])
         return self._latents[key]
 
-    def stage_fsn(self, name: str, ir: BackboneView, pretrained_apm: APMHead, labels: Labels,
+    def _finetune_batches(self, seed: int, labels: Labels | None = None) -> Callable:
+        """The fine-tuning schedule's batches per epoch: the same data order for IR+ft and every FSN model
+        of one seed."""
+        return lambda e: self._loader(self.train, self.cfg["train"]["batch_size"], stage_seed(seed, "finetune", e),
+                                      labels)
+
+    def _finetune_lr(self) -> float:
+        return self.cfg["fsn"]["lr"] or self.cfg["train"]["lr"]
+
+    def stage_irft(self, ir: BackboneView, seed: int) -> BackboneView:
+        """IR+ft, the equal-compute control: the IR model trained further with exactly FSN's schedule
+        (epochs, lr, data order of ``seed``) and the backbone's own loss at F only."""
+        name = f"irft_s{seed}"
+        torch.manual_seed(stage_seed(seed, name))
+        view = BackboneView(copy.deepcopy(ir.model), self.manager)
+
+        def step(item):
+            return view.training_loss(move_batch(item[0], self.device), self.F)
+
+        self._fit(name, [view.model], step, self._finetune_batches(seed), self.cfg["fsn"]["epochs"],
+                  self._finetune_lr(), self.cfg["train"]["grad_clip"], seed=seed)
+        return view
+
+    def _apm_labels(self, labels: Labels, full_future: Labels) -> Labels:
+        """The APM's training labels: censored agents' labels dropped (-1) when ``labels.full_future_only``."""
+        if not self.cfg["labels"]["full_future_only"]:
+            return labels
+        return [torch.where(full, label, -1) for label, full in zip(labels, full_future)]
+
+    def stage_fsn(self, name: str, seed: int, ir: BackboneView, pretrained_apm: APMHead, labels: Labels,
                   lambda_kl: float) -> FlexiSteps:
         """FSN trained from the IR model: encoder and bank with the backbone's loss and ``lambda_kl`` KL."""
-        cfg, train = self.cfg["fsn"], self.cfg["train"]
-        torch.manual_seed(stage_seed(self.seed, name))
+        cfg = self.cfg["fsn"]
+        torch.manual_seed(stage_seed(seed, name))
         fsn_model = self._flexisteps(ir)
         model, fsn = fsn_model.backbone, fsn_model.fsn
         fsn.apm.load_state_dict(pretrained_apm.state_dict())
-        fsn.apm.requires_grad_(False)  # pre-trained; it only routes agents when fsn.route is "apm"
+        fsn_model.prepare_training()  # the APM is pre-trained; it only routes agents when fsn.route is "apm"
 
         def step(item):
             batch, batch_labels, _ = item
             return fsn_model(move_batch(batch, self.device), labels=batch_labels.to(self.device), mode="loss",
                              route=cfg["route"], lambda_kl=lambda_kl, temperature=cfg["temperature"])
 
-        self._fit(name, [model, fsn], step,
-                  lambda e: self._loader(self.train, train["batch_size"], stage_seed(self.seed, name, e), labels),
-                  cfg["epochs"], cfg["lr"] or train["lr"], train["grad_clip"])
+        self._fit(name, [model, fsn], step, self._finetune_batches(seed, labels), cfg["epochs"], self._finetune_lr(),
+                  self.cfg["train"]["grad_clip"], seed=seed)
         fsn.apm.requires_grad_(True)
         return fsn
 
+    # ------------------------------------------------------------------ the models of the protocol
+
+    def variant_seeds(self, score: str) -> list[int]:
+        """The seeds a Table 2 row repeats under: ``seeds`` for the main score's rows (Table 1's FSN and its
+        KL-off twin), ``ablation.seeds`` for the other scores'."""
+        return self.seeds if score == self.cfg["labels"]["score"] else self.ablation_seeds
+
+    def build(self) -> dict:
+        """Train (or load) every model: ``ir``, ``it`` {f: view}, ``irft`` {seed: view}, ``variants`` {variant:
+        {"score", "kl", "fsn" {seed: FlexiSteps}, "apm" {seed: APMHead}}}, ``labels``, ``label_predictions``."""
+        ir = self.stage_backbone("ir", self.F)
+        it = {f: ir if f == self.F else self.stage_backbone(f"it{f}", f)
+              for f in sorted(set(self.cfg["horizons"]["it"]) | {self.F})}  # IT at F is the IR training
+        bank = self.stage_label_bank(ir) if self.cfg["labels"]["source"] == "bank" else None
+        label_predictions = self._label_predictions(it, ir, bank)
+        labels = self.stage_labels(label_predictions, ir.targets)
+        main_score = self.cfg["labels"]["score"]
+        apm_labels = {s: self._apm_labels(labels[s]["train"], labels["full_future"]["train"]) for s in self._scores()}
+        pretrained = {}
+        for score in self._scores():
+            torch.manual_seed(stage_seed(self.seed, f"apm_{score}"))
+            apm = APMHead(ir.spec.latent_dim, self.cfg["horizons"]["labels"], hidden=self.cfg["apm"]["hidden"])
+            self.stage_apm(f"apm_{score}", ir, apm.to(self.device), apm_labels[score])
+            pretrained[score] = apm
+        irft = {seed: self.stage_irft(ir, seed) for seed in self.seeds}
+        plan = [(main_score, True)] + [(s, kl) for s in self.cfg["ablation"]["scores"]
+                                       for kl in self.cfg["ablation"]["kl"] if (s, kl) != (main_score, True)]
+        trained: dict[tuple[str, int], FlexiSteps] = {}
+        variants: dict[str, dict] = {}
+        for score, kl in plan:
+            variant = variant_name(score, kl)
+            # with every agent through every sub-decoder and no KL, labels do not enter FSN training: one model
+            # (per seed) serves the KL-off row of every score
+            shares = not kl and self.cfg["fsn"]["route"] == "all"
+            base = "fsn_nokl" if shares else f"fsn_{variant}"
+            entry = variants[variant] = {"score": score, "kl": kl, "fsn": {}, "apm": {}}
+            for seed in self.variant_seeds(score):
+                if (base, seed) not in trained:
+                    trained[base, seed] = self.stage_fsn(f"{base}_s{seed}", seed, ir, pretrained[score],
+                                                         labels[score]["train"],
+                                                         self.cfg["fsn"]["lambda_kl"] if kl else 0.0)
+                fsn = entry["fsn"][seed] = trained[base, seed]
+                apm = pretrained[score]
+                if self.cfg["apm"]["refit"]:
+                    apm = copy.deepcopy(pretrained[score])
+                    self.stage_apm(f"apm_{variant}_s{seed}", fsn.backbone, apm, apm_labels[score], seed=seed)
+                entry["apm"][seed] = apm
+        return {"ir": ir, "it": it, "irft": irft, "variants": variants, "labels": labels,
+                "label_predictions": label_predictions}
+
     # ------------------------------------------------------------------ evaluation
 
-    @torch.no_grad()
-    def evaluate(self, it: dict[int, BackboneView], ir: BackboneView, variants: dict[str, dict],
-                 labels: dict[str, dict[str, Labels]]) -> dict:
-        """Val metrics of every method; see :mod:`fsn_plugin.protocol.report` for the layout."""
-        table, threshold = self.cfg["horizons"]["table"], self.cfg["eval"]["miss_threshold_m"]
-        it_of = {h: int(round_up(torch.tensor([h]), sorted(it))[0]) for h in table}
-        rows = {method: {h: DisplacementMetrics([h], threshold) for h in table} for method in ("IR", "IT", "CV")}
-        for name in variants:
-            rows[f"FSN/{name}"] = {h: DisplacementMetrics([h], threshold) for h in table}
-        adaptive = {key: AdaptiveMetrics(threshold) for name, v in variants.items() for key in v["apms"]}
-        apm_hits = {key: [0, 0] for key in adaptive}
-        chosen = {key: [] for key in adaptive}
-        figures = []
-        for batch, index in self._batches(self.val):
-            target = ir.targets(batch)
-            own = {f: it[f].backbone_prediction(batch) for f in sorted(set(it_of.values()) | {self.F})}  # it[F] is IR
-            cv = constant_velocity(target.history, target.history_valid, self.F) if target.history is not None else None
-            for h in table:
-                for method, pred in (("IR", own[self.F]), ("IT", own[it_of[h]])):
-                    rows[method][h].update(pred.traj, target.future, target.valid, pred.probs, target.eval_mask)
-                if cv is not None:
-                    rows["CV"][h].update(cv, target.future, target.valid, None, target.eval_mask)
-            for name, variant in variants.items():
-                fsn = variant["fsn"]
+    def _evaluated(self, models: dict) -> list[Evaluated]:
+        """Every Table 1 and Table 2 model as :class:`Evaluated` (CV, IT, IR, IR+ft and FSN per seed)."""
+        horizons = self.eval_horizons
+        it, window = models["it"], self.cfg["eval"]["cv_window"]
+        it_of = {h: int(round_up(torch.tensor([h]), sorted(it))[0]) for h in horizons}
+
+        def backbone(view):
+            return lambda batch: ([(view.backbone_prediction(batch), horizons)], None)
+
+        def it_rows(batch):
+            return [(it[f].backbone_prediction(batch), [h for h in horizons if it_of[h] == f])
+                    for f in sorted(set(it_of.values()))], None
+
+        def cv(batch):
+            target = models["ir"].targets(batch)
+            if target.history is None:  # an adapter without histories in its targets: no CV row
+                return [], None
+            traj = constant_velocity(target.history, target.history_valid, self.F, window)
+            one = torch.zeros(len(traj), 1, device=traj.device)
+            return [(Prediction(traj, one, torch.full((len(traj),), self.F, device=traj.device)), horizons)], None
+
+        def fsn_rows(fsn: FlexiSteps, apm: APMHead):
+            def predict(batch):
                 latent, call = fsn.backbone.encode(batch)
-                for h in table:
-                    out = fsn.decode(batch, latent, call, h)
-                    pred = out.prediction
-                    rows[f"FSN/{name}"][h].update(pred.traj, target.future, target.valid, pred.probs, target.eval_mask)
-                for key, apm in variant["apms"].items():
-                    horizon = apm.predict(latent)
-                    out = fsn.decode(batch, latent, call, horizon)
-                    pred = out.prediction
-                    adaptive[key].update(pred.traj, target.future, target.valid, pred.probs, target.eval_mask, horizon)
-                    if name == self.main_variant and len(figures) < self.cfg["output"]["scene_figures"]:
-                        figures.append(self._figure_data(batch, out, target))
-                    truth = torch.cat([labels[key.split(":")[1]]["val"][i] for i in index]).to(horizon.device)
-                    known = truth > 0
-                    apm_hits[key][0] += int((horizon[known] == truth[known]).sum())
-                    apm_hits[key][1] += int(known.sum())
-                    chosen[key].append(torch.stack([horizon[known].cpu(), truth[known].cpu()], 1))
-        results = {"table1": {method: {h: m.compute()[h] for h, m in by_h.items()} for method, by_h in rows.items()},
-                   "adaptive": {}, "it_model_of": it_of, "labels_source": self.cfg["labels"]["source"]}
-        for key, metric in adaptive.items():
-            hits, total = apm_hits[key]
-            pairs = torch.cat(chosen[key]) if chosen[key] else torch.zeros(0, 2, dtype=torch.long)
-            results["adaptive"][key] = metric.compute() | {
-                "apm_accuracy": hits / total if total else None, "labelled_agents": total,
-                "apm_horizons": pairs[:, 0].tolist(), "label_horizons": pairs[:, 1].tolist()}
-        results["figures"] = figures
-        return results
+                fixed = [(fsn.decode(batch, latent, call, h).prediction, [h]) for h in horizons]
+                chosen = apm.predict(latent)
+                return fixed, (fsn.decode(batch, latent, call, chosen).prediction, chosen)
+            return predict
 
-    def _figure_data(self, batch, out, target) -> dict:
-        """The first scene of a batch: history, ground truth, the K modes and the chosen horizon per agent."""
-        rows = torch.nonzero(target.scene == target.scene[0]).squeeze(1)
-        pick = lambda t: None if t is None else t[rows].cpu().tolist()  # noqa: E731
-        return {"history": pick(target.history), "history_valid": pick(target.history_valid),
-                "future": pick(target.future), "valid": pick(target.valid), "traj": pick(out.prediction.traj),
-                "probs": pick(out.prediction.probs), "horizon": pick(out.horizon), "focal": pick(target.eval_mask)}
+        rows = [Evaluated("IT", it_rows), Evaluated("IR", backbone(models["ir"])), Evaluated("CV", cv)]
+        rows += [Evaluated(f"IR+ft/s{seed}", backbone(view)) for seed, view in models["irft"].items()]
+        for variant, entry in models["variants"].items():
+            rows += [Evaluated(f"FSN/{variant}/s{seed}", fsn_rows(fsn, entry["apm"][seed]))
+                     for seed, fsn in entry["fsn"].items()]
+        return rows
 
-    # ------------------------------------------------------------------ the whole protocol
+    @property
+    def eval_horizons(self) -> list[int]:
+        return sorted(set(self.cfg["horizons"]["table"]) | set(self.cfg["horizons"]["labels"]))
+
+    def _meta(self, models: dict, split: str) -> dict:
+        main = variant_name(self.cfg["labels"]["score"], True)
+        window = self.cfg["eval"]["cv_window"]
+        table1 = [["IT", "IT"], ["IR", "IR"], ["IR+ft", "IR+ft"], ["FSN", f"FSN/{main}"],
+                  [f"CV (mean velocity, last {window} observations)", "CV"]]
+        it = sorted(models["it"])
+        return {"adapter": self.cfg["adapter"], "split": split, "table1": table1, "control": "IR+ft",
+                "control_label": "IR+ft", "main": main,
+                "variants": {v: {"score": e["score"], "kl": e["kl"], "model": f"FSN/{v}", "seeds": sorted(e["fsn"])}
+                             for v, e in models["variants"].items()},
+                "miss_threshold_m": self.cfg["eval"]["miss_threshold_m"], "future": self.F,
+                "table_horizons": self.cfg["horizons"]["table"], "label_horizons": self.cfg["horizons"]["labels"],
+                "labels_source": self.cfg["labels"]["source"], "cv_window": window,
+                "it_model_of": {h: int(round_up(torch.tensor([h]), it)[0]) for h in self.cfg["horizons"]["table"]},
+                "seeds": self.seeds, "ablation_seeds": self.ablation_seeds}
+
+    def _figure_collector(self, samples: SampleSet, key: str, figures: list) -> Callable:
+        """Keeps the first scene of each batch predicted by ``key`` until ``output.scene_figures`` are kept."""
+        wanted = self.cfg["output"]["scene_figures"]
+
+        def collect(model, index, target, pred, chosen):
+            if model != key or len(figures) >= wanted:
+                return
+            rows = torch.nonzero(target.scene == target.scene[0]).squeeze(1)
+            pick = lambda t: None if t is None else t[rows].cpu().tolist()  # noqa: E731
+            figures.append({"history": pick(target.history), "history_valid": pick(target.history_valid),
+                            "future": pick(target.future), "valid": pick(target.valid), "traj": pick(pred.traj),
+                            "probs": pick(pred.probs), "horizon": pick(chosen), "focal": pick(target.eval_mask),
+                            "lanes": self._lanes(samples.scenes[index[0]], target, rows)})
+        return collect
+
+    @staticmethod
+    def _lanes(scene, target, rows, reach_m: float = 80.0) -> list | None:
+        """The scene's lanes within ``reach_m`` of its focal agent, in the prediction frame (None if the
+        frame cannot be recovered: no history, not one focal agent, or a focal agent that stood still)."""
+        focal_rows = torch.nonzero(target.eval_mask[rows]).squeeze(1)
+        if target.history is None or len(focal_rows) != 1 or int(scene.focal.sum()) != 1:
+            return None
+        history = target.history[rows[focal_rows[0]]].cpu().double().numpy()
+        history[~target.history_valid[rows[focal_rows[0]]].cpu().numpy()] = float("nan")
+        world = scene.positions[int(scene.focal.argmax()), : scene.num_observed][-len(history):]
+        frame = fit_frame(world, history[-len(world):])
+        if frame is None:
+            return None
+        centre = frame.to_frame(world[np.isfinite(world).all(1)][-1])
+        lanes = [frame.to_frame(scene.lanes.centerline(k)) for k in range(len(scene.lanes))]
+        return [lane.tolist() for lane in lanes if np.linalg.norm(lane - centre, axis=1).min() < reach_m]
+
+    def _evaluate_into(self, models: dict, samples: SampleSet, labels: dict[str, Labels], out_dir: Path,
+                       split: str) -> None:
+        """Evaluate every model on ``samples``; write ``per_agent.npz`` and ``results.json`` into ``out_dir``."""
+        from fsn_plugin.protocol.summary import summarize
+
+        meta = self._meta(models, split)
+        main_seed = models["variants"][meta["main"]]["fsn"]
+        figures: list = []
+        collect = self._figure_collector(samples, f"FSN/{meta['main']}/s{min(main_seed)}", figures)
+        columns = evaluate(self._evaluated(models), self._batches(samples), models["ir"].targets, self.eval_horizons,
+                           {s: labels[s] for s in self._scores()}, collect)
+        write_columns(out_dir / "per_agent.npz", columns)
+        histogram = self.manifest.data["stages"]["labels"]["histogram"]
+        results = {"meta": meta, "summary": summarize(columns, meta), "figures": figures,
+                   "labels_train": {s: histogram[f"{s}/train"] for s in self._scores()}}
+        atomic_write_json(out_dir / "results.json", results)
 
     def run(self) -> dict:
         """Run (or finish) every stage; return the results also written to ``results.json``."""
         from fsn_plugin.protocol import report
 
         self.stage_data()
-        ir = self.stage_backbone("ir", self.F)
-        it = {f: ir if f == self.F else self.stage_backbone(f"it{f}", f)
-              for f in sorted(set(self.cfg["horizons"]["it"]) | {self.F})}  # IT at F is the IR training
-        labels = self.stage_labels(it, ir)
-        main_score = self.cfg["labels"]["score"]
-        scores = sorted(set(self.cfg["ablation"]["scores"]) | {main_score})
-        pretrained = {}
-        for score in scores:
-            torch.manual_seed(stage_seed(self.seed, f"apm_{score}"))
-            apm = APMHead(ir.spec.latent_dim, self.cfg["horizons"]["labels"], hidden=self.cfg["apm"]["hidden"])
-            self.stage_apm(f"apm_{score}", ir, apm.to(self.device), labels[score]["train"])
-            pretrained[score] = apm
-        plan = [(main_score, True)] + [(s, kl) for s in self.cfg["ablation"]["scores"]
-                                       for kl in self.cfg["ablation"]["kl"] if (s, kl) != (main_score, True)]
-        self.main_variant = variant_name(main_score, True)
-        variants: dict[str, dict] = {}
-        for score, kl in plan:
-            # with every agent through every sub-decoder and no KL, labels do not enter FSN training: one model
-            # serves the KL-off row of every score
-            shares = not kl and self.cfg["fsn"]["route"] == "all"
-            train_name = "fsn_nokl" if shares else f"fsn_{variant_name(score, kl)}"
-            trained = next((v["fsn"] for v in variants.values() if v["train_name"] == train_name), None)
-            if trained is None:
-                trained = self.stage_fsn(train_name, ir, pretrained[score], labels[score]["train"],
-                                         self.cfg["fsn"]["lambda_kl"] if kl else 0.0)
-            apm = copy.deepcopy(pretrained[score])
-            self.stage_apm(f"apm_{variant_name(score, kl)}", trained.backbone, apm, labels[score]["train"])
-            variants[variant_name(score, kl)] = {"fsn": trained, "train_name": train_name, "score": score, "kl": kl,
-                                                 "apms": {f"{variant_name(score, kl)}:{score}": apm}}
-        path = self.run_dir / "results.json"
-        self._stage("eval", lambda: atomic_write_json(path, self.evaluate(it, ir, variants, labels)))
-        results = report.load_results(path)
-        report.write_all(results, self.cfg, self.run_dir, self.manifest, log=self.log)
+        models = self.build()
+        val_labels = {key: value["val"] for key, value in models["labels"].items()}
+        self._stage("eval", lambda: self._evaluate_into(models, self.val, val_labels, self.run_dir, "val"))
+        results = report.load_results(self.run_dir / "results.json")
+        report.write_all(results, self.cfg["name"], self.run_dir, self.cfg["output"]["plots"], self.manifest,
+                         log=self.log)
         return results
+
+    def evaluate_split(self, data: Path, map_dir: Path, data_format: str, name: str) -> Path:
+        """``fsn eval``: every model of this finished run on another split, into ``<run>/eval-<name>/``."""
+        from fsn_plugin.protocol import report
+
+        unfinished = [stage for stage, entry in self.manifest.data["stages"].items() if entry.get("status") != "done"]
+        if unfinished or not self.manifest.done("eval"):
+            raise ConfigError(f"{self.run_dir}: the run is not finished (stage {(unfinished or ['eval'])[0]}); "
+                              "finish it with fsn run first")
+        for label, path in (("--data", data), ("--map-dir", map_dir)):
+            if not Path(path).is_dir():
+                raise ConfigError(f"fsn eval: {label} {path} is not a directory")
+        out_dir = self.run_dir / f"eval-{name}"
+        reader = make_reader(data_format, map_dir=str(map_dir), radius_m=self.cfg["data"]["radius_m"])
+        summary = prepare(reader, reader.files(str(data)), out_dir / "cache", workers=self.cfg["data"]["workers"],
+                          lenient=self.cfg["data"]["lenient"], progress=not self.quiet, log=self.log)
+        self.log(f"{name}: read {summary.read}, kept {summary.kept}, skipped {dict(summary.skipped)}")
+        samples = self._samples(out_dir / "cache")
+        models = self.build()
+        per_score, full = self._label_split(samples, models["label_predictions"], models["ir"].targets)
+        self._evaluate_into(models, samples, per_score | {"full_future": full}, out_dir, name)
+        report.write_all(report.load_results(out_dir / "results.json"), f"{self.cfg['name']}, {name}", out_dir,
+                         self.cfg["output"]["plots"], log=self.log)
+        return out_dir

@@ -4,8 +4,15 @@
 # for 10 epochs (more optimiser steps on a small set), IT trained at 10 and 20 steps only (IT at 5 is IT-10
 # cut to 5, IT at 15 is IT-20 cut, IT at 25 and 30 is the IR model; results.json records which model
 # serves each column), FSN fine-tuned 4 epochs from the IR model at lr 5e-4.
+# Seeds: IR, IT, the labels and the pre-trained APM train once (seed 0; together ~26 of the run's minutes).
+# IR+ft (the control: IR fine-tuned 4 epochs at lr 5e-4 in FSN's data order, HiVT's own loss), FSN with
+# KL and its KL-off twin repeat under seeds 0, 1 and 2 (3 x 3 x ~3.5 min), so each FSN row carries a
+# paired interval over agents and seeds. The score ablation (FDE, ADE scores) is left to the demo here: at
+# one seed its rows cannot be told apart (the previous run put them within 0.1 m); add them back with
+# -o "ablation.scores=[frechet,fde,ade]" (about 8 more minutes at ablation.seeds [0]).
 name: hivt_av1_cpu
 seed: 0
+seeds: [0, 1, 2]
 device: cpu
 adapter: hivt
 model: {embed_dim: 64, local_radius: 30.0}
@@ -25,5 +32,5 @@ train: {epochs: 10, batch_size: 8, lr: 2.0e-3, weight_decay: 1.0e-4}
 labels: {source: it, score: frechet, reduction: min}
 apm: {epochs: 30, lr: 1.0e-3}
 fsn: {epochs: 4, lambda_kl: 0.5, route: all, lr: 5.0e-4}
-ablation: {scores: [frechet, fde, ade], kl: [true, false]}
+ablation: {scores: [frechet], kl: [true, false]}
 eval: {batch_size: 32}

@@ -1,0 +1,46 @@
+"""The rigid map between a scene's world (city) frame and the frame of an adapter's targets and predictions.
+
+An adapter predicts in a frame of its own per scene (HiVT: centred on and rotated to an agent). The
+toolkit recovers it from the data: the least-squares rotation and translation (Kabsch) that carry the
+scene's observed positions of the focal agent onto the target's history of the same agent. It serves
+the scene figures (lanes drawn in the prediction frame) and the city-frame predictions of ``fsn eval``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MIN_SPREAD_M = 0.5  # below this the focal agent barely moved and its track cannot fix a rotation
+
+
+@dataclass(frozen=True)
+class RigidFrame:
+    """``frame = world @ rotation.T + shift``; [2, 2] rotation (det +1), [2] shift (m)."""
+
+    rotation: np.ndarray
+    shift: np.ndarray
+
+    def to_frame(self, world: np.ndarray) -> np.ndarray:
+        """[..., 2] world points -> the same points in the frame."""
+        return world @ self.rotation.T + self.shift
+
+    def to_world(self, frame: np.ndarray) -> np.ndarray:
+        """[..., 2] frame points -> world points."""
+        return (frame - self.shift) @ self.rotation
+
+
+def fit_frame(world: np.ndarray, frame: np.ndarray) -> RigidFrame | None:
+    """The rigid map carrying ``world`` [n, 2] onto ``frame`` [n, 2] (paired points, NaN rows ignored).
+
+    None when fewer than two finite pairs remain or the points span less than ``MIN_SPREAD_M``.
+    """
+    keep = np.isfinite(world).all(1) & np.isfinite(frame).all(1)
+    world, frame = world[keep].astype(np.float64), frame[keep].astype(np.float64)
+    if len(world) < 2 or np.linalg.norm(world - world.mean(0), axis=1).max() < MIN_SPREAD_M:
+        return None
+    a, b = world - world.mean(0), frame - frame.mean(0)
+    u, _, vt = np.linalg.svd(a.T @ b)
+    sign = np.sign(np.linalg.det(u @ vt)) or 1.0
+    rotation = (u @ np.diag([1.0, sign]) @ vt).T
+    return RigidFrame(rotation, frame.mean(0) - world.mean(0) @ rotation.T)

@@ -1,0 +1,86 @@
+"""Seed means, paired bootstrap intervals and adaptive comparisons computed from per-agent columns."""
+import numpy as np
+import pytest
+
+from fsn_plugin.protocol.summary import label_split, majority_share, paired_bootstrap, summarize
+
+
+def test_bootstrap_interval_over_agents_matches_the_normal_approximation():
+    rng = np.random.default_rng(1)
+    diff = rng.normal(0.3, 2.0, size=(1, 4000))
+    mean, low, high, agents = paired_bootstrap(diff)
+    half = 1.96 * diff.std(ddof=1) / np.sqrt(4000)  # closed form for the mean of iid draws
+    assert agents == 4000 and mean == pytest.approx(diff.mean())
+    assert low == pytest.approx(mean - half, abs=0.15 * half) and high == pytest.approx(mean + half, abs=0.15 * half)
+
+
+def test_bootstrap_adds_the_spread_between_seeds_and_leaves_out_nan_agents():
+    rng = np.random.default_rng(2)
+    agent_noise = rng.normal(0, 0.01, size=500)
+    same = np.stack([agent_noise + 0.5] * 3)
+    shifted = np.stack([agent_noise + 0.5 + offset for offset in (-1.0, 0.0, 1.0)])
+    shifted[1, 7] = np.nan
+    _, low_same, high_same, _ = paired_bootstrap(same)
+    _, low_shift, high_shift, agents = paired_bootstrap(shifted)
+    assert high_same - low_same < 0.01  # one tight agent distribution, identical seeds
+    assert high_shift - low_shift > 0.5  # seeds 1 m apart: the seed resampling widens the interval
+    assert agents == 499
+
+
+def _columns(offset: float, seeds=(0, 1)) -> tuple[dict, dict]:
+    """Two agents per sample, 100 focal agents; FSN's FDE is the control's plus ``offset`` everywhere."""
+    rng = np.random.default_rng(0)
+    n, horizons = 200, np.array([10, 20, 30])
+    columns = {"horizons": horizons, "focal": np.arange(n) % 2 == 0, "full_future": np.arange(n) % 4 != 1,
+               "label/fde": np.where(np.arange(n) % 5 == 0, -1, np.array([10, 20, 30])[np.arange(n) % 3])}
+    for s in seeds:
+        base = rng.uniform(0.5, 3.0, size=(n, 3)) * horizons / 30
+        for model, shift in (("IR+ft", 0.0), ("FSN/fde_kl", offset)):
+            columns[f"minFDE/{model}/s{s}"] = base + shift
+            columns[f"minADE/{model}/s{s}"] = (base + shift) / 2
+            columns[f"p_best/{model}/s{s}"] = np.full((n, 3), 0.5)
+        chosen = np.array([10, 20, 30])[(np.arange(n) + s) % 3]
+        columns[f"chosen/FSN/fde_kl/s{s}"] = chosen
+        at = np.searchsorted(horizons, chosen)
+        columns[f"adaptive_minFDE/FSN/fde_kl/s{s}"] = base[np.arange(n), at] + offset
+        columns[f"adaptive_minADE/FSN/fde_kl/s{s}"] = (base[np.arange(n), at] + offset) / 2
+    meta = {"table1": [["IR+ft", "IR+ft"], ["FSN", "FSN/fde_kl"]], "control": "IR+ft", "main": "fde_kl",
+            "variants": {"fde_kl": {"score": "fde", "kl": True, "model": "FSN/fde_kl"}},
+            "miss_threshold_m": 2.0, "future": 30, "label_horizons": [10, 20, 30]}
+    return columns, meta
+
+
+def test_summary_of_a_constant_offset():
+    columns, meta = _columns(-0.2)
+    out = summarize(columns, meta)
+    control, fsn = out["table1"]["IR+ft"][30], out["table1"]["FSN"][30]
+    assert fsn["minFDE"][0] == pytest.approx(control["minFDE"][0] - 0.2) and fsn["seeds"] == 2
+    per_seed = [columns[f"minFDE/IR+ft/s{s}"][columns["focal"], 2].mean() for s in (0, 1)]
+    assert control["minFDE"] == pytest.approx([np.mean(per_seed), np.std(per_seed, ddof=1)])
+    interval = out["fsn_minus_control"]["fde_kl"][30]
+    assert interval["low"] == pytest.approx(-0.2) and interval["high"] == pytest.approx(-0.2)
+    assert interval["excludes_zero"] and interval["agents"] == 100
+    adaptive = out["table2"]["fde_kl"]["adaptive"]
+    assert adaptive["minFDE"][0] == pytest.approx(adaptive["control_minFDE"][0] - 0.2)
+    assert adaptive["vs_control_same_horizons"]["mean"] == pytest.approx(-0.2)
+    apm = adaptive["apm"]
+    labels, focal = columns["label/fde"], columns["focal"]
+    agents = (labels > 0) & focal
+    expected = np.mean([(columns[f"chosen/FSN/fde_kl/s{s}"][agents] == labels[agents]).mean() for s in (0, 1)])
+    assert apm["focal"]["accuracy"][0] == pytest.approx(expected) and apm["focal"]["agents"] == agents.sum()
+    assert np.sum(apm["confusion"]["counts"]) == 2 * agents.sum()
+
+
+def test_no_difference_gives_an_interval_around_zero():
+    out = summarize(*_columns(0.0))
+    interval = out["fsn_minus_control"]["fde_kl"][20]
+    assert interval["low"] <= 0 <= interval["high"] and not interval["excludes_zero"]
+
+
+def test_label_split_and_chance_level():
+    labels = np.array([5, 5, 10, -1, 30, 5])
+    full = np.array([True, True, False, False, True, False])
+    split = label_split(labels, full, [5, 10, 30])
+    assert split["full_future"] == {"5": 2, "10": 0, "30": 1, "none": 0}
+    assert split["censored"] == {"5": 1, "10": 1, "30": 0, "none": 1}
+    assert majority_share(labels[labels > 0]) == pytest.approx(3 / 5) and majority_share(labels[:0]) is None
