@@ -17,7 +17,6 @@ import fsn_plugin
 from fsn_plugin.data.argoverse1 import Argoverse1Reader
 from fsn_plugin.data.synthetic import generate_dataset
 from fsn_plugin.plugins import AdapterManager
-from fsn_plugin.score.scores import horizon_labels, horizon_scores
 
 HORIZONS = (5, 10, 15, 20, 25, 30)
 
@@ -39,10 +38,8 @@ def main(steps: int) -> None:
     optimizer = torch.optim.AdamW(fsn.parameters(), lr=1e-3)
     for step in range(steps):
         batch = batches[step % len(batches)]
-        with torch.no_grad():  # labels: the best horizon of each agent under the model's own predictions
-            own = fsn.fsn.backbone.backbone_prediction(batch)
-            target = fsn.fsn.backbone.targets(batch)
-            labels = horizon_labels(horizon_scores(own.traj, target.future, HORIZONS, gt_mask=target.valid), HORIZONS)
+        # labels: the best horizon of each agent under the model's own predictions (Eq. 8)
+        labels = fsn_plugin.batch_labels(fsn.fsn.backbone, batch, HORIZONS)
         with fsn.fsn.observe() as seen:  # your own forward and loss, as they are
             traj, logits = model(batch)
             own_loss = ((traj - batch.fut.unsqueeze(1)) ** 2).mean()

@@ -6,8 +6,9 @@
 """
 from importlib.metadata import version
 
+from fsn_plugin.labels import batch_labels
 from fsn_plugin.retrofit import FlexiSteps, FSNModel, FSNOutput, retrofit
 from fsn_plugin.train import FSNTrainingMixin
 
 __version__ = version("fsn-plugin")
-__all__ = ["FSNModel", "FSNOutput", "FSNTrainingMixin", "FlexiSteps", "retrofit", "__version__"]
+__all__ = ["FSNModel", "FSNOutput", "FSNTrainingMixin", "FlexiSteps", "batch_labels", "retrofit", "__version__"]

@@ -62,3 +62,62 @@ def example_model():
     torch.manual_seed(0)
     manager = AdapterManager("example")
     return manager.hook.fsn_build_model(options=manager.hook.fsn_model_options(), horizon=30)
+
+
+# ---------------------------------------------------------------- every hook is called by some test
+# Adapter hooks are recorded by a monitor on every plugin manager the toolkit creates; registration hooks
+# when the registry collects them. After a whole-suite run (or any run with FSN_HOOK_COVERAGE=1), a hookspec
+# no test called fails the session.
+
+HOOKS_CALLED: set[str] = set()
+_DESELECTED: list = []
+
+
+def _monitor_managers() -> None:
+    from fsn_plugin import plugins
+
+    make = plugins._new_manager
+
+    def monitored():
+        manager = make()
+        manager.add_hookcall_monitoring(lambda name, impls, kwargs: HOOKS_CALLED.add(name),
+                                        lambda outcome, name, impls, kwargs: None)
+        return manager
+
+    plugins._new_manager = monitored
+    collect = plugins.Registry.collect
+
+    def collect_recorded(self):
+        HOOKS_CALLED.update(name for name in ("fsn_register_adapters", "fsn_register_scores")
+                            if getattr(self.manager.hook, name).get_hookimpls())
+        collect(self)
+
+    plugins.Registry.collect = collect_recorded
+
+
+def pytest_configure(config):
+    _monitor_managers()
+
+
+def pytest_deselected(items):
+    _DESELECTED.extend(items)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    from fsn_plugin import hookspecs
+
+    whole = os.environ.get("FSN_HOOK_COVERAGE") == "1" or (
+             exitstatus == 0 and not _DESELECTED and not session.config.option.keyword
+             and not session.config.option.markexpr and all(Path(a).resolve() in (REPO, REPO / "tests")
+                                                            for a in session.config.args))
+    if not whole:
+        return
+    hooks = {name for name in dir(hookspecs) if name.startswith("fsn_")}
+    missing = sorted(hooks - HOOKS_CALLED)
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if reporter:
+        reporter.write_line(f"hook coverage: {len(hooks) - len(missing)}/{len(hooks)} hookspecs called by the tests")
+    if missing:
+        if reporter:
+            reporter.write_line(f"FAILED hook coverage: no test calls {', '.join(missing)}")
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

@@ -106,3 +106,12 @@ def test_kl_is_zero_on_equal_features_and_trains_only_the_student():
         kl_distillation(student, teacher[:2])
     with pytest.raises(ValueError, match="temperature"):
         kl_distillation(student, teacher, temperature=0)
+
+
+def test_apm_predict_ignores_dropout_in_training_mode():
+    torch.manual_seed(0)
+    apm = APMHead(16, range(5, 31), dropout=0.9).train()
+    latent = torch.randn(64, 16)
+    first = apm.predict(latent)
+    assert all(torch.equal(apm.predict(latent), first) for _ in range(5))
+    assert torch.equal(first, apm.eval().predict(latent))

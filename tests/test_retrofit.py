@@ -141,3 +141,36 @@ def test_mixin_in_a_lightning_module(example_samples):
     assert len(module.seen) == 2
     for loss, parts in module.seen:
         assert loss == pytest.approx(parts["own"] + parts["reg"] + parts["cls"] + 0.5 * parts["kl"], rel=1e-5)
+
+
+def test_batch_labels_is_the_argmin_of_the_backbones_own_scores(example_model, example_batch):
+    from fsn_plugin import batch_labels
+
+    def frechet(a, b):  # the textbook recursion (Eiter and Mannila), in plain Python
+        d = [[float((a[i] - b[j]).norm()) for j in range(len(b))] for i in range(len(a))]
+        c = [[0.0] * len(b) for _ in a]
+        for i in range(len(a)):
+            for j in range(len(b)):
+                prev = [c[i - 1][j] if i else None, c[i][j - 1] if j else None, c[i - 1][j - 1] if i and j else None]
+                prev = [p for p in prev if p is not None]
+                c[i][j] = max(min(prev), d[i][j]) if prev else d[i][j]
+        return c[-1][-1]
+
+    fsn = retrofit(example_model.eval(), "example", HORIZONS)
+    labels = batch_labels(fsn.fsn.backbone, example_batch, HORIZONS)
+    assert (labels > 0).sum() > len(labels) // 2
+    pred = fsn.fsn.backbone.backbone_prediction(example_batch)
+    target = fsn.fsn.backbone.targets(example_batch)
+    for i in range(0, len(labels), 5):  # a direct per-agent computation: min over modes of d_F / f
+        q = []
+        for f in HORIZONS:
+            if not target.valid[i, f - 1]:
+                q.append(float("inf"))
+                continue
+            keep = target.valid[i, :f]
+            d = min(frechet(pred.traj[i, k, :f][keep].double(), target.future[i, :f][keep].double())
+                    for k in range(pred.traj.shape[1]))
+            q.append(d / f)
+        best = min(q)
+        want = -1 if best == float("inf") else max(f for f, v in zip(HORIZONS, q) if abs(v - best) < 1e-9)
+        assert int(labels[i]) == want

@@ -37,8 +37,12 @@ class APMHead(nn.Module):
 
     @torch.no_grad()
     def predict(self, latent: Tensor) -> Tensor:
-        """[N] long: the horizon (in steps) of the largest logit for each agent."""
-        return self.horizon_values.long()[self(latent).argmax(-1)]
+        """[N] long: the horizon (in steps) of the largest logit for each agent; deterministic (no dropout)
+        in training mode too, so routing by the APM during training is what inference will do."""
+        logits = latent
+        for layer in self.mlp:
+            logits = logits if isinstance(layer, nn.Dropout) else layer(logits)
+        return self.horizon_values.long()[logits.argmax(-1)]
 
     def loss(self, logits: Tensor, labels: Tensor) -> dict[str, Tensor]:
         """``L_APM = L_cls + L_reg`` (Eqs. 11-14).
