@@ -408,6 +408,23 @@ class HiVT(nn.Module):
         return self.decoder(local_embed=local_embed, global_embed=global_embed)
 
 
+# the type of each architecture hyper-parameter of HiVT (a checkpoint's are checked before building)
+HPARAM_KINDS = {"historical_steps": int, "future_steps": int, "num_modes": int, "rotate": bool, "node_dim": int,
+                "edge_dim": int, "embed_dim": int, "num_heads": int, "dropout": float, "num_temporal_layers": int,
+                "num_global_layers": int, "local_radius": float}
+
+
+_KIND_WORDS = {int: "a positive integer", float: "a non-negative number", bool: "true or false"}
+
+
+def _bad_hparam(value, kind: type) -> bool:
+    if kind is bool:
+        return not isinstance(value, bool)
+    if isinstance(value, bool) or not isinstance(value, (int, float) if kind is float else int):
+        return True
+    return value < 1 if kind is int else not 0 <= value < math.inf
+
+
 def load_hivt_checkpoint(path, map_location="cpu", **overrides) -> HiVT:
     """A :class:`HiVT` with the weights of a checkpoint of the authors' code or of this one.
 
@@ -422,10 +439,21 @@ def load_hivt_checkpoint(path, map_location="cpu", **overrides) -> HiVT:
     state = saved.get("state_dict", saved) if isinstance(saved, dict) else None
     if not isinstance(state, dict):
         raise CheckpointError(f"{path}: holds no state_dict")
-    hparams = dict(saved.get("hyper_parameters", {})) if "state_dict" in saved else {}
+    hparams = saved.get("hyper_parameters", {}) if "state_dict" in saved else {}
+    if not isinstance(hparams, dict):
+        raise CheckpointError(f"{path}: hyper_parameters is a {type(hparams).__name__}, not a mapping")
+    hparams = dict(hparams)
     if "embed_dim" not in hparams and "decoder.loc.0.weight" in state:
         hparams["embed_dim"] = state["decoder.loc.0.weight"].shape[0]
-    model = HiVT(**{**hparams, **overrides})
+    hparams.update(overrides)
+    bad = next((key for key, kind in HPARAM_KINDS.items() if key in hparams and _bad_hparam(hparams[key], kind)), None)
+    if bad:
+        raise CheckpointError(f"{path}: hyper_parameters[{bad!r}] = {hparams[bad]!r} is not "
+                              f"{_KIND_WORDS[HPARAM_KINDS[bad]]}")
+    if hparams.get("embed_dim", 64) % hparams.get("num_heads", 8):
+        raise CheckpointError(f"{path}: hyper_parameters embed_dim {hparams.get('embed_dim', 64)} is not a multiple "
+                              f"of num_heads {hparams.get('num_heads', 8)}")
+    model = HiVT(**hparams)
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as error:
