@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from importlib import resources
@@ -96,17 +97,41 @@ def cmd_bench(args) -> None:
     bench.run(args.what, args)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the defaults in every help text and errors in one line."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _at_least(low: int):
+    """An argparse type: an integer >= ``low``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        return value
+    return parse
+
+
 def parser() -> argparse.ArgumentParser:
-    top = argparse.ArgumentParser(prog="fsn", description=__doc__)
+    top = _Parser(prog="fsn", description=__doc__)
     sub = top.add_subparsers(dest="command", required=True)
 
     def with_overrides(p):
         p.add_argument("-o", "--override", action="append", default=[], metavar="KEY=VALUE",
                        help="set a config key, e.g. -o train.epochs=2 (repeatable)")
-        p.add_argument("--quiet", action="store_true", help="no progress bars or stage logs")
+        p.add_argument("--quiet", action="store_true", help="no progress bars or epoch lines (stage lines stay)")
 
     p = sub.add_parser("run", help="run the paper's protocol for a config")
-    p.add_argument("config", type=Path)
+    p.add_argument("config", type=Path, help="the YAML config (keys: fsn_plugin/config.py DEFAULTS)")
     with_overrides(p)
     p.set_defaults(func=cmd_run)
 
@@ -118,19 +143,19 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="evaluate a finished run's models on another split")
     p.add_argument("run_dir", type=Path, help="the run folder (holds manifest.json)")
     p.add_argument("--data", required=True, type=Path, help="the split's folder")
-    p.add_argument("--map-dir", required=True, type=Path)
-    p.add_argument("--format", choices=["argoverse1", "argoverse2", "interaction"], help="default: the run's")
+    p.add_argument("--map-dir", required=True, type=Path, help="the split's maps")
+    p.add_argument("--format", choices=["argoverse1", "argoverse2", "interaction"], help="None: the run's")
     p.add_argument("--name", help="names the output folder eval-<name> (default: the split's folder name)")
-    p.add_argument("--device", help="default: the run's")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--device", help="None: the run's")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("generate", help="write synthetic scenes in the Argoverse 1 formats")
-    p.add_argument("out", type=Path)
-    p.add_argument("--train", type=int, default=2000)
-    p.add_argument("--val", type=int, default=400)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("out", type=Path, help="the new dataset folder (written whole or not at all)")
+    p.add_argument("--train", type=_at_least(1), default=2000, help="train scenes")
+    p.add_argument("--val", type=_at_least(0), default=400, help="val scenes")
+    p.add_argument("--seed", type=_at_least(0), default=0, help="seeds the city and every scene")
+    p.add_argument("--workers", type=_at_least(1), default=None, help="processes (None: one per core)")
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser("plugins", help="list the adapters and scores found, and from where")
@@ -138,19 +163,19 @@ def parser() -> argparse.ArgumentParser:
 
     data = sub.add_parser("data", help="data commands").add_subparsers(dest="data_command", required=True)
     p = data.add_parser("prepare", help="read a split into a scene cache")
-    p.add_argument("--format", required=True, choices=["argoverse1", "argoverse2", "interaction"])
+    p.add_argument("--format", required=True, choices=["argoverse1", "argoverse2", "interaction"], help="the dataset")
     p.add_argument("--input", required=True, type=Path, help="the split's folder")
     p.add_argument("--map-dir", type=Path, help="maps (Argoverse 1: vector-map XML or centerline npz)")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", required=True, type=Path, help="the cache folder")
+    p.add_argument("--workers", type=_at_least(1), default=2, help="processes reading files")
     p.add_argument("--lenient", action="store_true", help="skip and count bad records instead of stopping")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (the summary line stays)")
     p.set_defaults(func=cmd_prepare)
 
     p = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
-    p.add_argument("what", choices=["frechet", "data", "overhead"])
+    p.add_argument("what", choices=["frechet", "data", "overhead"], help="what to measure")
     p.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
-    p.add_argument("--adapter", default="hivt", help="overhead: the backbone (default hivt)")
+    p.add_argument("--adapter", default="hivt", help="overhead: the backbone")
     p.add_argument("--device", default="cpu", help="overhead: cpu or cuda")
     p.set_defaults(func=cmd_bench)
     return top
@@ -160,9 +185,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         args.func(args)
+        sys.stdout.flush()
     except USER_ERRORS as error:
         print(f"fsn: error: {error}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # whoever read stdout stopped (fsn plugins | head): end quietly, as on SIGPIPE
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + 13
     return 0
 
 

@@ -9,8 +9,10 @@ import copy
 import difflib
 import hashlib
 import json
+import math
 import os
 import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -73,13 +75,79 @@ CHOICES = {
     "fsn.route": ("all", "label", "apm"),
     "data.format": ("argoverse1", "argoverse2", "interaction"),
 }
-POSITIVE_INTS = ("train.epochs", "train.batch_size", "apm.epochs", "apm.batch_size", "eval.batch_size",
-                 "horizons.future", "eval.cv_window")
 PRESENTATION = ("output.plots", "output.scene_figures", "data.workers", "train.num_workers")
 
 
 class ConfigError(ValueError):
     """A config that cannot be used; the message names the key or file."""
+
+
+def _number(kind: type, low: float, above: bool = False, optional: bool = False) -> Callable[[Any], str | None]:
+    """A rule: a finite ``kind`` (int; float also takes ints) >= ``low`` (> with ``above``), or null if ``optional``."""
+    what = {(int, 0): "a non-negative integer", (int, 1): "a positive integer"}.get((kind, low)) if kind is int \
+        else None
+    what = (what or f"{'an integer' if kind is int else 'a number'} {'>' if above else '>='} {low:g}") + \
+        " or null" * optional
+
+    def check(value: Any) -> str | None:
+        if value is None and optional:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int if kind is int else (int, float)) or \
+                not math.isfinite(value) or value < low or (above and value == low):
+            return f"must be {what}"
+        return None
+    return check
+
+
+def _flag(value: Any) -> str | None:
+    return None if isinstance(value, bool) else "must be true or false"
+
+
+def _text(optional: bool = False) -> Callable[[Any], str | None]:
+    return lambda value: None if isinstance(value, str) or (optional and value is None) else \
+        f"must be a string{' or null' * optional}"
+
+
+def _flags(value: Any) -> str | None:
+    ok = isinstance(value, list) and value and all(isinstance(v, bool) for v in value)
+    return None if ok else "must be a non-empty list of true/false"
+
+
+# the rule of every key that CHOICES and the checks in _validate do not cover
+RULES: dict[str, Callable[[Any], str | None]] = {
+    "seed": _number(int, 0),
+    "adapter": _text(),
+    "data.train": _text(optional=True), "data.val": _text(optional=True), "data.map_dir": _text(optional=True),
+    "data.cache": _text(optional=True),
+    "data.radius_m": _number(float, 0, above=True),
+    "data.max_train": _number(int, 1, optional=True), "data.max_val": _number(int, 1, optional=True),
+    "data.lenient": _flag, "data.in_memory": _flag, "data.workers": _number(int, 1),
+    "horizons.future": _number(int, 1),
+    "train.epochs": _number(int, 1), "train.batch_size": _number(int, 1), "train.lr": _number(float, 0, above=True),
+    "train.weight_decay": _number(float, 0), "train.grad_clip": _number(float, 0, above=True, optional=True),
+    "train.num_workers": _number(int, 0),
+    "labels.full_future_only": _flag,
+    "apm.epochs": _number(int, 1), "apm.lr": _number(float, 0, above=True), "apm.hidden": _number(int, 1, optional=True),
+    "apm.batch_size": _number(int, 1), "apm.refit": _flag,
+    "fsn.epochs": _number(int, 1), "fsn.lambda_kl": _number(float, 0), "fsn.temperature": _number(float, 0, above=True),
+    "fsn.lr": _number(float, 0, above=True, optional=True), "fsn.warm_start": _flag,
+    "ablation.kl": _flags,
+    "eval.batch_size": _number(int, 1), "eval.miss_threshold_m": _number(float, 0, above=True),
+    "eval.cv_window": _number(int, 1),
+    "output.root": _text(), "output.plots": _flag, "output.scene_figures": _number(int, 0),
+}
+# keys with checks of their own in _validate
+CHECKED_APART = ("name", "seeds", "device", "model", "horizons.table", "horizons.it", "horizons.labels",
+                 "horizons.bank", "labels.score", "ablation.scores", "ablation.seeds")
+
+
+def leaves(config: dict, prefix: str = "") -> list[str]:
+    """Every dotted key of ``config`` (``model`` counts as one key: it holds the adapter's options)."""
+    out = []
+    for key, value in config.items():
+        dotted = f"{prefix}{key}"
+        out += leaves(value, dotted + ".") if isinstance(value, dict) and dotted != "model" else [dotted]
+    return out
 
 
 def _expand(dotted: str, value: str) -> str:
@@ -114,7 +182,10 @@ def _override(config: dict, item: str) -> None:
     key, sep, raw = item.partition("=")
     if not sep or not key:
         raise ConfigError(f"override {item!r}: expected key=value")
-    value = yaml.safe_load(raw) if raw else None
+    try:
+        value = yaml.safe_load(raw) if raw else None
+    except yaml.YAMLError as error:
+        raise ConfigError(f"override {item!r}: not valid YAML: {_yaml_problem(error)}") from None
     nested: dict = {}
     cursor = nested
     parts = key.split(".")
@@ -135,10 +206,10 @@ def _validate(config: dict) -> None:
     for dotted, options in CHOICES.items():
         if get(config, dotted) not in options:
             raise ConfigError(f"config: '{dotted}' must be one of {options}, got {get(config, dotted)!r}")
-    for dotted in POSITIVE_INTS:
-        value = get(config, dotted)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ConfigError(f"config: '{dotted}' must be a positive integer, got {value!r}")
+    for dotted, rule in RULES.items():
+        problem = rule(get(config, dotted))
+        if problem:
+            raise ConfigError(f"config: '{dotted}' {problem}, got {get(config, dotted)!r}")
     if config["eval"]["cv_window"] < 2:
         raise ConfigError(f"config: 'eval.cv_window' must be at least 2 observed steps, got {config['eval']['cv_window']}")
     _validate_seeds(config)
@@ -156,6 +227,57 @@ def _validate(config: dict) -> None:
             config[section][key] = _expand(dotted, config[section][key])
     if not isinstance(config["name"], str) or not re.fullmatch(r"[A-Za-z0-9._-]+", config["name"]):
         raise ConfigError(f"config: 'name' must be letters, digits, '.', '_' or '-', got {config['name']!r}")
+    _check_future(config)
+    _check_scores(config)
+    _check_device(config["device"])
+
+
+def _check_future(config: dict) -> None:
+    from fsn_plugin.data.cache import reader_class
+
+    steps = reader_class(config["data"]["format"]).NUM_FUTURE
+    if config["horizons"]["future"] > steps:
+        raise ConfigError(f"config: 'horizons.future' is {config['horizons']['future']}, but {config['data']['format']} "
+                          f"scenes hold {steps} future steps")
+
+
+def _check_scores(config: dict) -> None:
+    from fsn_plugin.plugins import get_registry
+
+    known = get_registry().scores
+    named = config["ablation"]["scores"]
+    if not isinstance(named, list) or not named:
+        raise ConfigError(f"config: 'ablation.scores' must be a non-empty list of score names, got {named!r}")
+    for dotted, names in (("labels.score", [config["labels"]["score"]]), ("ablation.scores", named)):
+        unknown = [n for n in names if not isinstance(n, str) or n not in known]
+        if unknown:
+            raise ConfigError(f"config: '{dotted}' names the unknown score {unknown[0]!r} (registered: "
+                              f"{', '.join(sorted(known))})")
+
+
+def _check_device(name: Any) -> None:
+    import torch
+
+    try:
+        device = torch.device(name) if isinstance(name, str) else None
+    except (RuntimeError, TypeError):
+        device = None
+    if device is None:
+        raise ConfigError(f"config: 'device' must be cpu, cuda, cuda:<index> or mps, got {name!r}")
+    if device.type == "cuda":
+        count = torch.cuda.device_count()
+        if (device.index or 0) >= count:
+            raise ConfigError(f"config: 'device' is {name!r}, but this machine has {count} CUDA device(s)")
+    elif device.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise ConfigError(f"config: 'device' is {name!r}, but MPS is not available here")
+    elif device.type != "cpu":
+        raise ConfigError(f"config: 'device' must be cpu, cuda, cuda:<index> or mps, got {name!r}")
+
+
+def _yaml_problem(error: yaml.YAMLError) -> str:
+    """The one-line gist of a YAML error (its position is reported apart)."""
+    return getattr(error, "problem", None) or str(error).strip().splitlines()[0]
 
 
 def _validate_seeds(config: dict) -> None:
@@ -184,7 +306,9 @@ def load_config(source: str | Path | dict | None = None, overrides: list[str] = 
         except OSError as error:
             raise ConfigError(f"config: cannot read {path}: {error.strerror}") from None
         except yaml.YAMLError as error:
-            raise ConfigError(f"config: {path} is not valid YAML: {error}") from None
+            mark = getattr(error, "problem_mark", None)
+            where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark else str(path)
+            raise ConfigError(f"config: {where}: not valid YAML: {_yaml_problem(error)}") from None
         if not isinstance(loaded, dict):
             raise ConfigError(f"config: {path} must hold a mapping")
         _merge(config, loaded)
@@ -194,6 +318,20 @@ def load_config(source: str | Path | dict | None = None, overrides: list[str] = 
         _override(config, item)
     _validate(config)
     return config
+
+
+# the keys that determine the output of a stage; any other stage depends on every key but PRESENTATION
+DATA_KEYS = ("data.format", "data.train", "data.val", "data.map_dir", "data.radius_m", "data.max_train",
+             "data.max_val", "data.lenient", "data.cache")
+BACKBONE_KEYS = DATA_KEYS + ("seed", "device", "adapter", "model", "horizons.future", "train")  # IR and IT
+
+
+def stage_keys(stage: str, config: dict) -> dict[str, Any]:
+    """``{dotted key: value}`` of the keys that determine the output of ``stage`` (a section names its keys)."""
+    names = DATA_KEYS if stage == "data" else BACKBONE_KEYS if re.fullmatch(r"ir|it\d+", stage) else None
+    keys = [k for k in leaves(config) if k not in PRESENTATION and
+            (names is None or any(k == n or k.startswith(n + ".") for n in names))]
+    return {k: get(config, k) for k in keys}
 
 
 def config_hash(config: dict) -> str:

@@ -51,3 +51,78 @@ def test_unreadable_file(tmp_path):
     (tmp_path / "bad.yaml").write_text("a: [1,\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(tmp_path / "bad.yaml")
+
+
+@pytest.mark.parametrize("override, message", [
+    ("train.lr=-1", "'train.lr' must be a number > 0, got -1"),
+    ("train.lr=0", "'train.lr' must be a number > 0, got 0"),
+    ("train.lr=abc", "'train.lr' must be a number > 0, got 'abc'"),
+    ("train.lr=.inf", "'train.lr' must be a number > 0, got inf"),
+    ("apm.lr=-0.1", "'apm.lr' must be a number > 0"),
+    ("fsn.lr=0", "'fsn.lr' must be a number > 0 or null"),
+    ("fsn.lambda_kl=-0.5", "'fsn.lambda_kl' must be a number >= 0"),
+    ("fsn.temperature=0", "'fsn.temperature' must be a number > 0"),
+    ("fsn.epochs=0", "'fsn.epochs' must be a positive integer"),
+    ("eval.miss_threshold_m=0", "'eval.miss_threshold_m' must be a number > 0"),
+    ("data.radius_m=-5", "'data.radius_m' must be a number > 0"),
+    ("train.num_workers=-1", "'train.num_workers' must be a non-negative integer"),
+    ("data.workers=0", "'data.workers' must be a positive integer"),
+    ("data.max_train=-3", "'data.max_train' must be a positive integer or null, got -3"),
+    ("data.max_val=0", "'data.max_val' must be a positive integer or null, got 0"),
+    ("data.lenient=yes please", "'data.lenient' must be true or false"),
+    ("seed=abc", "'seed' must be a non-negative integer, got 'abc'"),
+    ("seed=-1", "'seed' must be a non-negative integer"),
+    ("seed=true", "'seed' must be a non-negative integer, got True"),
+    ("train.grad_clip=0", "'train.grad_clip' must be a number > 0 or null"),
+    ("apm.hidden=0", "'apm.hidden' must be a positive integer or null"),
+    ("output.scene_figures=-1", "'output.scene_figures' must be a non-negative integer"),
+    ("ablation.kl=[]", "'ablation.kl' must be a non-empty list of true/false"),
+    ("labels.score=frechett", "'labels.score' names the unknown score 'frechett' (registered: "),
+    ("ablation.scores=[frechet,nope]", "'ablation.scores' names the unknown score 'nope'"),
+    ("ablation.scores=[]", "'ablation.scores' must be a non-empty list of score names"),
+    ("device=cuda:99", "'device' is 'cuda:99', but this machine has "),
+    ("device=banana", "'device' must be cpu, cuda, cuda:<index> or mps, got 'banana'"),
+    ("device=3", "'device' must be cpu, cuda, cuda:<index> or mps, got 3"),
+    ("horizons.future=31", "'horizons.future' is 31, but argoverse1 scenes hold 30 future steps"),
+    ("train.lr=[1,", "override 'train.lr=[1,': not valid YAML: "),
+])
+def test_every_key_is_checked_at_load_time(override, message):
+    with pytest.raises(ConfigError) as caught:
+        load_config({"horizons": {"future": 31, "table": [5, 10], "it": [5, 10], "labels": [5, 10], "bank": [5, 10]}}
+                    if override.startswith("horizons.future") else None, [override])
+    assert message in str(caught.value) and len(str(caught.value).splitlines()) == 1, str(caught.value)
+
+
+def test_every_default_key_has_a_check():
+    from fsn_plugin.config import CHECKED_APART, CHOICES, DEFAULTS, RULES, leaves
+
+    assert set(leaves(DEFAULTS)) == set(RULES) | set(CHOICES) | set(CHECKED_APART)
+
+
+def test_future_length_follows_the_format():
+    assert load_config({"data": {"format": "argoverse2"}, "horizons": {"future": 60}})["horizons"]["future"] == 60
+    with pytest.raises(ConfigError, match="'horizons.future' is 61, but argoverse2 scenes hold 60 future steps"):
+        load_config({"data": {"format": "argoverse2"}, "horizons": {"future": 61}})
+
+
+@pytest.mark.parametrize("text, where", [
+    ("name: x\ntrain: {epochs: 3\n", r"bad.yaml:3:1: not valid YAML: expected ',' or '}', but got '<stream end>'"),
+    ("name: x\n  seed: 2\n", r"bad.yaml:2:7: not valid YAML: mapping values are not allowed here"),
+    ("a: [1,\n", r"bad.yaml:2:1: not valid YAML"),
+])
+def test_yaml_errors_are_one_line_with_line_and_column(tmp_path, text, where):
+    (tmp_path / "bad.yaml").write_text(text)
+    with pytest.raises(ConfigError) as caught:
+        load_config(tmp_path / "bad.yaml")
+    assert where in str(caught.value) and len(str(caught.value).splitlines()) == 1, str(caught.value)
+
+
+def test_stage_keys_cover_what_determines_each_stage():
+    from fsn_plugin.config import PRESENTATION, leaves, stage_keys
+
+    config = load_config({})
+    data, ir, it, fsn = (stage_keys(s, config) for s in ("data", "ir", "it10", "fsn_frechet_kl"))
+    assert "data.radius_m" in data and "train.lr" not in data and "data.workers" not in data
+    assert set(data) < set(ir) and ir == it and "train.lr" in ir and "fsn.lambda_kl" not in ir
+    assert "train.num_workers" not in ir and "seed" in ir and "model" in ir
+    assert set(fsn) == set(leaves(config)) - set(PRESENTATION)

@@ -48,9 +48,10 @@ class Argoverse1Reader(OneScenePerFile):
     """
 
     dataset = "argoverse1"
+    NUM_FUTURE = 30  # future steps of a scene with a future (the default num_future)
 
-    def __init__(self, map_dir: str | Path, radius_m: float = 50.0, num_observed: int = 20, num_future: int = 30,
-                 with_future: bool = True) -> None:
+    def __init__(self, map_dir: str | Path, radius_m: float = 50.0, num_observed: int = 20,
+                 num_future: int = NUM_FUTURE, with_future: bool = True) -> None:
         self.map_dir, self.radius_m = Path(map_dir), radius_m
         self.num_observed, self.num_future, self.with_future = num_observed, num_future, with_future
 

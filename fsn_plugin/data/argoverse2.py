@@ -56,8 +56,9 @@ class Argoverse2Reader(OneScenePerFile):
     """
 
     dataset = "argoverse2"
+    NUM_FUTURE = 60  # future steps of a scene with a future (the default num_future)
 
-    def __init__(self, radius_m: float = 50.0, num_observed: int = 50, num_future: int = 60,
+    def __init__(self, radius_m: float = 50.0, num_observed: int = 50, num_future: int = NUM_FUTURE,
                  map_dir: str | Path | None = None) -> None:
         self.radius_m, self.num_observed, self.num_future = radius_m, num_observed, num_future
 

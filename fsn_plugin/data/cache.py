@@ -44,10 +44,10 @@ from typing import Any, Callable
 
 import numpy as np
 from torch.utils.data import Dataset
-from tqdm import tqdm
 
 from fsn_plugin.data.scene import DataError, Scene
 from fsn_plugin.io import atomic_write_json
+from fsn_plugin.progress import progress_bar
 
 INDEX = "index.json"
 LOCK = ".lock"
@@ -57,18 +57,23 @@ _PACK_NAME = re.compile(r"\d{5}-[0-9a-f]{16}")
 _MAX_DIMS = 4
 
 
-def make_reader(fmt: str, **options) -> Any:
-    """A reader of a data format: ``argoverse1``, ``argoverse2`` or ``interaction``."""
+def reader_class(fmt: str) -> type:
+    """The reader class of a data format: ``argoverse1``, ``argoverse2`` or ``interaction``."""
     if fmt == "argoverse1":
         from fsn_plugin.data.argoverse1 import Argoverse1Reader
-        return Argoverse1Reader(**options)
+        return Argoverse1Reader
     if fmt == "argoverse2":
         from fsn_plugin.data.argoverse2 import Argoverse2Reader
-        return Argoverse2Reader(**options)
+        return Argoverse2Reader
     if fmt == "interaction":
         from fsn_plugin.data.interaction import InteractionReader
-        return InteractionReader(**options)
+        return InteractionReader
     raise DataError(fmt, "unknown format", "expected argoverse1, argoverse2 or interaction")
+
+
+def make_reader(fmt: str, **options) -> Any:
+    """A reader of a data format (see :func:`reader_class`) with ``options``."""
+    return reader_class(fmt)(**options)
 
 
 @dataclass
@@ -257,8 +262,8 @@ def _prepare_locked(reader, files, cache_dir, workers, lenient, progress, pack_f
             if counts is not None:  # made by a lenient run: a strict run reads its files again
                 shutil.rmtree(cache_dir / name)
             jobs.append((reader, chunk, cache_dir / name, lenient))
-    bar = tqdm(total=sum(len(job[1]) for job in jobs), desc=f"prepare {cache_dir.name}", disable=not progress,
-               unit="file")
+    bar = progress_bar(total=sum(len(job[1]) for job in jobs), desc=f"prepare {cache_dir.name}", enabled=progress,
+                       unit="file")
     pool = multiprocessing.get_context("fork").Pool(workers, _worker_start, (lock, os.getpid())) \
         if workers > 1 and len(jobs) > 1 else None
     try:

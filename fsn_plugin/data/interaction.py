@@ -158,9 +158,10 @@ class InteractionReader:
     """
 
     dataset = "interaction"
+    NUM_FUTURE = 30  # future steps of a scene with a future (the default num_future)
 
-    def __init__(self, map_dir: str | Path, radius_m: float = 50.0, num_observed: int = 10, num_future: int = 30,
-                 window_stride: int = 10, location: str | None = None) -> None:
+    def __init__(self, map_dir: str | Path, radius_m: float = 50.0, num_observed: int = 10,
+                 num_future: int = NUM_FUTURE, window_stride: int = 10, location: str | None = None) -> None:
         self.map_dir, self.radius_m = Path(map_dir), radius_m
         self.num_observed, self.num_future = num_observed, num_future
         self.window_stride, self.location = window_stride, location

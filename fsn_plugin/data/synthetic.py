@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from fsn_plugin.data.scene import TURN_CODES, LaneMap
+from fsn_plugin.data.scene import TURN_CODES, DataError, LaneMap
 from fsn_plugin.io import atomic_write_text, atomic_write_bytes
 
 CITY = "SYN"
@@ -304,9 +305,26 @@ def generate_dataset(out: str | Path, num_train: int = 2000, num_val: int = 400,
     """Write a synthetic Argoverse-1-format dataset (layout in the module docstring).
 
     Scene ``key`` of every split is seeded by ``(seed, key)``; train keys are 0..num_train-1, val keys
-    follow, so the splits never share a scene. Returns the number of scenes written per split.
+    follow, so the splits never share a scene. Returns the number of scenes written per split. The
+    dataset is written to a temporary folder beside ``out`` and renamed into place, so ``out`` (absent or
+    empty before) holds a whole dataset or nothing.
     """
     out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DataError(out, "output exists", "not an empty folder; remove it or choose another")
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        _write_dataset(tmp, num_train, num_val, seed, workers)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {"train": num_train, "val": num_val}
+
+
+def _write_dataset(out: Path, num_train: int, num_val: int, seed: int, workers: int | None) -> None:
     lanes = build_city(seed)
     write_vector_map_xml(lanes, out / "map_files" / f"pruned_argoverse_{CITY}_00001_vector_map.xml")
     write_centerlines_npz(lanes, out / "map_centerlines" / f"{CITY}_centerlines.npz")
@@ -322,4 +340,3 @@ def generate_dataset(out: str | Path, num_train: int = 2000, num_val: int = 400,
     else:
         for job in jobs:
             _write_range(job)
-    return {"train": num_train, "val": num_val}

@@ -4,10 +4,12 @@ from __future__ import annotations
 import json
 import platform
 import time
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
-from fsn_plugin.config import ConfigError, config_hash
+from fsn_plugin.config import DEFAULTS, ConfigError, config_hash, get, leaves, stage_keys
 from fsn_plugin.io import atomic_write_json
 
 PACKAGES = ("fsn-plugin", "torch", "torch-geometric", "numpy", "numba", "pluggy")
@@ -26,26 +28,51 @@ def package_versions() -> dict[str, str]:
 class Manifest:
     """``<run>/manifest.json``, rewritten atomically on every change.
 
-    A run folder belongs to one config: reopening it with a config of another hash is refused, so
-    nothing already written is mixed with or lost to another run.
+    Each stage records the values of the config keys that determine it (:func:`fsn_plugin.config.stage_keys`).
+    Reopening a run folder with another config keeps the stages whose keys are unchanged (a key added to
+    the defaults since a stage ran counts as unchanged at its default) and runs the others again, each
+    named in one line; a finished run (``eval`` done) of another config is refused, so no result is lost.
     """
 
-    def __init__(self, run_dir: Path, config: dict) -> None:
-        self.path = run_dir / "manifest.json"
+    def __init__(self, run_dir: Path, config: dict, log: Callable[[str], None] = print) -> None:
+        self.path, self.config = run_dir / "manifest.json", config
         digest = config_hash(config)
         if self.path.exists():
             try:
                 self.data = json.loads(self.path.read_text())
             except ValueError:
                 raise ConfigError(f"{self.path}: unreadable manifest; move the run folder away to start over") from None
-            if self.data.get("config_hash") != digest:
-                raise ConfigError(f"{run_dir}: holds a run of another config (hash {self.data.get('config_hash')}, "
-                                  f"this one {digest}); choose another name (-o name=...)")
+            self._reuse(run_dir, log)
+            self.data.update(config=config, config_hash=digest, seed=config["seed"])
         else:
             self.data = {"config": config, "config_hash": digest, "seed": config["seed"],
                          "versions": package_versions(), "created": time.strftime("%Y-%m-%d %H:%M:%S"),
                          "stages": {}}
-            self.save()
+        self.save()
+
+    def _reuse(self, run_dir: Path, log: Callable[[str], None]) -> None:
+        """Forget the stages whose keys changed (refused if the run is finished)."""
+        changed = {stage: difference for stage, entry in self.data["stages"].items()
+                   if (difference := self._changed_key(stage, entry))}
+        if changed and self.done("eval"):
+            stage, (key, old, new) = next(iter(changed.items()))
+            raise ConfigError(f"{run_dir}: holds a finished run of another config (its stage {stage} ran with "
+                              f"{key}={old!r}, this config has {new!r}); choose another name (-o name=...)")
+        for stage, (key, old, new) in changed.items():
+            log(f"[{stage}] runs again: {key} was {old!r}, now {new!r}")
+            del self.data["stages"][stage]
+            (run_dir / "checkpoints" / f"{stage}.partial").unlink(missing_ok=True)  # no resuming across configs
+
+    def _changed_key(self, stage: str, entry: dict) -> tuple[str, Any, Any] | None:
+        """The first key of ``stage`` whose value differs from the one it ran with, as (key, then, now)."""
+        recorded = entry.get("keys")
+        if recorded is None:  # recorded by a version that kept only the folder's config
+            recorded = {key: get(self.data["config"], key) for key in leaves(self.data["config"])}
+        for key, now in _plain(stage_keys(stage, self.config)).items():
+            then = recorded[key] if key in recorded else _plain(get(DEFAULTS, key))  # a key added since
+            if then != now:
+                return key, then, now
+        return None
 
     @classmethod
     def existing(cls, run_dir: Path) -> Manifest:
@@ -68,7 +95,8 @@ class Manifest:
 
     def start(self, stage: str) -> None:
         entry = self.data["stages"].setdefault(stage, {})
-        entry.update(status="running", started=entry.get("started", time.strftime("%Y-%m-%d %H:%M:%S")))
+        entry.update(status="running", keys=_plain(stage_keys(stage, self.config)),
+                     started=entry.get("started", time.strftime("%Y-%m-%d %H:%M:%S")))
         self.save()
 
     def progress(self, stage: str, **info) -> None:
@@ -78,3 +106,8 @@ class Manifest:
     def finish(self, stage: str, **info) -> None:
         self.data["stages"][stage].update(status="done", finished=time.strftime("%Y-%m-%d %H:%M:%S"), **info)
         self.save()
+
+
+def _plain(value: Any) -> Any:
+    """``value`` as it reads back from JSON (tuples become lists), for comparing with recorded keys."""
+    return json.loads(json.dumps(value, default=str))

@@ -28,7 +28,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
-from tqdm import tqdm
 
 from fsn_plugin.baselines import constant_velocity
 from fsn_plugin.config import ConfigError
@@ -37,6 +36,7 @@ from fsn_plugin.horizons import round_up
 from fsn_plugin.io import atomic_torch_save, atomic_write_json, load_checkpoint
 from fsn_plugin.nn import APMHead
 from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager
+from fsn_plugin.progress import progress_bar
 from fsn_plugin.protocol.evaluate import Evaluated, evaluate, write_columns
 from fsn_plugin.protocol.frames import fit_frame
 from fsn_plugin.protocol.manifest import Manifest
@@ -58,8 +58,9 @@ class SampleSet(Dataset):
 
     def __init__(self, scenes: SceneCache, transform: Callable, in_memory: bool, progress: bool) -> None:
         self.scenes, self.transform = scenes, transform
-        self.samples = [transform(scenes[i]) for i in tqdm(range(len(scenes)), desc=f"transform {scenes.cache_dir.name}",
-                                                           disable=not progress, leave=False)] if in_memory else None
+        self.samples = [transform(scenes[i]) for i in progress_bar(range(len(scenes)), enabled=progress, leave=False,
+                                                                   desc=f"transform {scenes.cache_dir.name}")] \
+            if in_memory else None
 
     def __len__(self) -> int:
         return len(self.scenes)
@@ -132,7 +133,7 @@ class Protocol:
         if self.read_only:
             raise ConfigError(f"{self.run_dir}: stage {name!r} has not run here (a run of an older version or "
                               "an unfinished one); finish it with fsn run first")
-        self.log(f"== {name}")
+        print(f"== {name}", flush=True)  # one line per stage, under --quiet too
         began = time.perf_counter()
         self.manifest.start(name)
         info = work() or {}

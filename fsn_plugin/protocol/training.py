@@ -12,9 +12,9 @@ from pathlib import Path
 
 import torch
 from torch import Tensor, nn
-from tqdm import tqdm
 
 from fsn_plugin.io import atomic_torch_save, load_checkpoint
+from fsn_plugin.progress import progress_bar
 
 _NO_DECAY = (nn.LayerNorm, nn.Embedding, nn.BatchNorm1d, nn.BatchNorm2d)
 
@@ -73,7 +73,7 @@ def fit(stage: str, modules: list[nn.Module], step: Callable[[object], dict[str,
         for module in modules:
             module.train()
         began, sums, count = time.perf_counter(), {}, 0
-        for batch in tqdm(batches(epoch), desc=f"{stage} {epoch + 1}/{epochs}", disable=not progress, leave=False):
+        for batch in progress_bar(batches(epoch), desc=f"{stage} {epoch + 1}/{epochs}", enabled=progress, leave=False):
             terms = step(batch)
             optimizer.zero_grad(set_to_none=True)
             terms["total"].backward()
