@@ -1,0 +1,110 @@
+"""This HPNet against the official code: parameter counts and the training-step time on the same batch.
+
+    python -m fsn_hpnet.bench params
+    python -m fsn_hpnet.bench step --repo /path/to/HPNet [--hidden 64] [--scenes 4] [--max-agents 26]
+
+``step`` builds both models with the same weights and times, alternately, one training step of each
+(forward, the authors' loss, backward, AdamW step) on the same batch of Argoverse 1 scenes (the first
+``--scenes`` train files of the shared sample, the ``--max-agents`` agents nearest to the focal agent of
+each); the first round warms up and is not counted. :func:`training_step_times` is the function behind it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch_geometric.data import Batch
+
+from fsn_hpnet.model import HPNet
+from fsn_hpnet.transform import ARGOVERSE_OPTIONS, hpnet_argoverse_transform
+
+
+def av1_batch(data_root: str | Path, scenes: int = 4, max_agents: int | None = 26, split: str = "train") -> Batch:
+    """The first ``scenes`` files of ``<data_root>/argoverse1/forecasting/<split>/data`` as one HPNet batch."""
+    from fsn_plugin.data.argoverse1 import Argoverse1Reader
+
+    root = Path(data_root) / "argoverse1"
+    reader = Argoverse1Reader(root / "map_centerlines")
+    files = reader.files(root / "forecasting" / split / "data")[:scenes]
+    if len(files) < scenes:
+        raise FileNotFoundError(f"{root / 'forecasting' / split / 'data'}: {len(files)} files, {scenes} wanted")
+    options = {**ARGOVERSE_OPTIONS, "max_agents": max_agents}
+    return Batch.from_data_list([hpnet_argoverse_transform(reader.read_scene(f), options) for f in files])
+
+
+def parameter_counts() -> dict[str, int]:
+    """Parameters of each variant at the authors' default hyper-parameters."""
+    return {variant: sum(p.numel() for p in HPNet(variant).parameters()) for variant in ("argoverse", "interaction")}
+
+
+def _step(model, batch, optimizer, official: bool) -> float:
+    start = time.perf_counter()
+    loss = model.training_step(batch.clone(), 0) if official else model.loss(batch)["total"]
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return time.perf_counter() - start
+
+
+def training_step_times(batch: Batch, repo: str | Path, hidden_dim: int = 64, repeats: int = 3,
+                        seed: int = 0) -> dict:
+    """Seconds per training step of the official HPNet (Argoverse) and of this one, same weights and batch.
+
+    Returns ``{"official": [s, ...], "ours": [...], "official_median", "ours_median", "ratio"}`` (ratio:
+    ours / official, medians), plus the batch's agent and lane counts and the thread count.
+    """
+    from fsn_hpnet.official import import_official, official_hparams
+
+    official = import_official(repo, "argoverse")
+    torch.manual_seed(seed)
+    theirs = official.HPNet(**official_hparams("argoverse", hidden_dim=hidden_dim)).train()
+    theirs.log = lambda *args, **kwargs: None  # Lightning logging needs a Trainer
+    ours = HPNet("argoverse", hidden_dim=hidden_dim).train()
+    ours.load_state_dict(theirs.state_dict(), strict=True)
+    optimizers = {name: torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=1e-4)
+                  for name, model in (("official", theirs), ("ours", ours))}
+    times = {"official": [], "ours": []}
+    for round_ in range(repeats + 1):
+        for name, model in (("official", theirs), ("ours", ours)):
+            seconds = _step(model, batch, optimizers[name], name == "official")
+            if round_:
+                times[name].append(seconds)
+    result = {**times, "official_median": statistics.median(times["official"]),
+              "ours_median": statistics.median(times["ours"])}
+    result["ratio"] = result["ours_median"] / result["official_median"]
+    result.update(agents=int(batch["agent"].num_nodes), lanes=int(batch["lane"].num_nodes), hidden_dim=hidden_dim,
+                  threads=torch.get_num_threads())
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m fsn_hpnet.bench", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("params", help="parameter counts at the authors' defaults")
+    step = sub.add_parser("step", help="training-step time, this HPNet vs the official checkout")
+    step.add_argument("--repo", default=os.environ.get("FSN_HPNET_REPO"), help="official checkout ($FSN_HPNET_REPO)")
+    step.add_argument("--data", default=os.environ.get("FSN_SHARED_DATA", "../shared/data"))
+    step.add_argument("--hidden", type=int, default=64)
+    step.add_argument("--scenes", type=int, default=4)
+    step.add_argument("--max-agents", type=int, default=26)
+    step.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    if args.command == "params":
+        print(json.dumps(parameter_counts()))
+        return 0
+    if not args.repo:
+        parser.error("step: give --repo or set FSN_HPNET_REPO")
+    batch = av1_batch(args.data, args.scenes, args.max_agents)
+    result = training_step_times(batch, args.repo, args.hidden, args.repeats)
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,256 @@
+"""HPNet: the official state_dict layout (both variants), forward and loss, the data transform on real data,
+checkpoints, and the official checkout (optional: FSN_HPNET_REPO)."""
+import os
+import pickle
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch_geometric.data import Batch
+
+from fsn_hpnet.model import HPNet, future_targets, load_hpnet_checkpoint, predict_mask, reachable
+from fsn_hpnet.transform import (ARGOVERSE_OPTIONS, INTERACTION_OPTIONS, hpnet_argoverse_transform,
+                                 hpnet_interaction_transform)
+from fsn_plugin.data.argoverse1 import Argoverse1Reader
+from fsn_plugin.data.scene import DataError
+
+DESIGN = Path(__file__).resolve().parents[2] / "shared" / "design"
+SMALL = {"hidden_dim": 16, "num_heads": 2}
+AV1_OPTIONS = {**ARGOVERSE_OPTIONS, "max_agents": 6}
+
+
+def listing(name: str) -> dict:
+    """``key (d0, d1)`` lines of a state_dict listing -> {key: shape}."""
+    path = DESIGN / name
+    if not path.exists():
+        pytest.skip(f"no {path}")
+    shapes = {}
+    for line in path.read_text().splitlines():
+        if line and not line.startswith("#"):
+            key, shape = line.rsplit(" (", 1)
+            shapes[key] = tuple(int(d) for d in shape.rstrip(")").split(",") if d.strip())
+    return shapes
+
+
+@pytest.mark.parametrize("variant, name, count", [("argoverse", "hpnet_argoverse_state_dict.txt", 4_069_881),
+                                                  ("interaction", "hpnet_interaction_state_dict.txt", 5_310_328)])
+def test_state_dict_is_the_official_one(variant, name, count):
+    model = HPNet(variant)
+    assert {k: tuple(v.shape) for k, v in model.state_dict().items()} == listing(name)
+    assert sum(p.numel() for p in model.parameters()) == count
+    print(f"HPNet-{variant}: {count:,} parameters")
+
+
+def test_bad_hyper_parameters():
+    with pytest.raises(ValueError, match="unknown variant 'nuscenes'"):
+        HPNet("nuscenes")
+    with pytest.raises(ValueError, match=r"unknown hyper-parameters \['pos_duration'\]"):
+        HPNet("interaction", pos_duration=10)
+
+
+@pytest.fixture(scope="module")
+def av1_scenes(real_data):
+    reader = Argoverse1Reader(real_data / "argoverse1" / "map_centerlines")
+    return [reader.read_scene(f) for f in reader.files(real_data / "argoverse1" / "forecasting" / "train" / "data")[:2]]
+
+
+@pytest.fixture(scope="module")
+def av1_batch(av1_scenes):
+    return Batch.from_data_list([hpnet_argoverse_transform(s, AV1_OPTIONS) for s in av1_scenes])
+
+
+@pytest.fixture(scope="module")
+def interaction_batch(real_data):
+    from fsn_plugin.data.interaction import InteractionReader
+
+    source = real_data / "interaction-testscenario"
+    scenes = InteractionReader(source, location="TestScenarioForScripts").read(source / "vehicle_tracks_000.csv").scenes
+    return Batch.from_data_list([hpnet_interaction_transform(s) for s in scenes[:3]])
+
+
+def test_transform_on_real_argoverse1(av1_scenes, av1_batch):
+    scene = av1_scenes[0]
+    data = hpnet_argoverse_transform(scene, ARGOVERSE_OPTIONS)
+    seen = scene.valid[:, :20].any(1)
+    agent = data["agent"]
+    assert agent.num_nodes == seen.sum() and agent.visible_mask.shape == (seen.sum(), 50)
+    rows = np.flatnonzero(seen)
+    assert np.array_equal(agent.visible_mask.numpy(), scene.valid[rows])
+    assert np.allclose(agent.position[agent.visible_mask].numpy() + data.origin.numpy(),
+                       scene.positions[rows][scene.valid[rows]], atol=1e-3)
+    moved = agent.visible_mask[:, 1:20] & agent.visible_mask[:, :19]
+    step = agent.position[:, 1:20] - agent.position[:, :19]
+    assert torch.allclose(agent.length[:, 1:][moved], step.norm(dim=-1)[moved], atol=1e-4)
+    assert (agent.length[:, 0] == 0).all() and (agent.length[:, 1:][~moved] == 0).all()
+    assert torch.allclose(torch.cos(agent.heading[:, 1:][moved]) * agent.length[:, 1:][moved], step[..., 0][moved],
+                          atol=1e-3)
+    assert scene.object_types[rows[agent.agent_index]] == "AGENT"
+    lane = data["lane"]
+    assert lane.num_nodes == len(scene.lanes) and data["centerline"].num_nodes == len(scene.lanes.points) - len(scene.lanes)
+    c2l = data["centerline", "lane"].centerline_to_lane_edge_index
+    assert torch.allclose(torch.zeros(lane.num_nodes).index_add_(0, c2l[1], data["centerline"].length), lane.length)
+    # the shared Argoverse 1 maps have no topology: geometric successors, where one lane ends the next begins
+    assert data.lane_topology == "geometric" and data["lane", "lane"].adjacent_edge_index.shape == (2, 0)
+    succ, pred = data["lane", "lane"].successor_edge_index, data["lane", "lane"].predecessor_edge_index
+    assert succ.shape[1] > 0 and torch.equal(succ, pred.flip(0))
+    ends = np.array([scene.lanes.centerline(k)[-1] for k in pred[0].tolist()])
+    starts = np.array([scene.lanes.centerline(k)[0] for k in pred[1].tolist()])
+    assert np.abs(ends - starts).max() < 0.1
+    kept = hpnet_argoverse_transform(scene, AV1_OPTIONS)["agent"]
+    assert kept.num_nodes == 6 and scene.object_types[rows][0] != "" and bool(kept.visible_mask[kept.agent_index, 19])
+    assert av1_batch["agent"].num_nodes == 12 and int(av1_batch["lane"].batch.max()) == 1
+
+
+def test_transform_uses_map_topology_where_the_format_has_it(real_data):
+    from fsn_plugin.data.argoverse2 import Argoverse2Reader
+
+    reader = Argoverse2Reader()
+    scene = reader.read_scene(reader.files(real_data / "argoverse2" / "train")[0])
+    data = hpnet_argoverse_transform(scene, {"num_historical_steps": 50, "num_future_steps": 60, "max_agents": 8})
+    lanes = scene.lanes
+    assert data.lane_topology == "map"
+    assert {tuple(e) for e in data["lane", "lane"].predecessor_edge_index.t().tolist()} == \
+        {tuple(e) for e in lanes.successors.tolist()}
+    assert data["lane", "lane"].adjacent_edge_index.shape[1] == (lanes.left_neighbor >= 0).sum() + (lanes.right_neighbor >= 0).sum()
+    geometric = hpnet_argoverse_transform(scene, {"num_historical_steps": 50, "num_future_steps": 60, "max_agents": 8,
+                                                  "lane_topology": "geometric"})
+    assert geometric.lane_topology == "geometric"
+    with pytest.raises(ValueError, match="lane_topology: 'roads'"):
+        hpnet_argoverse_transform(scene, {"num_historical_steps": 50, "num_future_steps": 60, "lane_topology": "roads"})
+
+
+def test_transform_rejects_a_scene_without_focal_agent(av1_scenes):
+    from dataclasses import replace
+
+    scene = replace(av1_scenes[0], focal=np.zeros_like(av1_scenes[0].focal))
+    with pytest.raises(DataError, match="no focal agent"):
+        hpnet_argoverse_transform(scene)
+
+
+def test_forward_shapes_and_probabilities(av1_batch, interaction_batch):
+    torch.manual_seed(0)
+    n = av1_batch["agent"].num_nodes
+    propose, output, prob = HPNet("argoverse", **SMALL).eval()(av1_batch)
+    assert propose.shape == output.shape == (n, 20, 6, 30, 2) and prob.shape == (n, 20, 6)
+    assert torch.isfinite(output).all() and torch.allclose(prob.sum(-1), torch.ones(n, 20))
+    outputs = HPNet("interaction", **SMALL).eval()(interaction_batch)
+    assert len(outputs) == 2 and outputs[1].shape == (interaction_batch["agent"].num_nodes, 10, 6, 30, 2)
+
+
+def test_loss_closed_form_and_gradients(av1_batch):
+    torch.manual_seed(0)
+    model = HPNet("argoverse", **SMALL)
+    agent = av1_batch["agent"]
+    target, mask = future_targets(agent.position, agent.visible_mask, 20, 30)
+    exact = target.unsqueeze(2).repeat(1, 1, 6, 1, 1)
+    n = agent.num_nodes
+    terms = model.loss(av1_batch, (exact, exact + 0.5, torch.full((n, 20, 6), 1 / 6)))
+    assert terms["propose"].item() == pytest.approx(0.0, abs=1e-7)
+    assert terms["refine"].item() == pytest.approx(2 * 0.5 * 0.5 ** 2, abs=1e-6)  # smooth L1 of 0.5, x and y
+    assert terms["prob"].item() == pytest.approx(float(np.log(6)), abs=1e-6)
+    keep = predict_mask(agent.visible_mask[:, :20], 2)
+    assert torch.equal(keep[:, 1:], agent.visible_mask[:, 1:20] & agent.visible_mask[:, :19]) and not keep[:, 0].any()
+    terms = model.loss(av1_batch)
+    assert all(torch.isfinite(v) for v in terms.values())
+    terms["total"].backward()
+    for name in ("Backbone.traj_propose.mlp.3.weight", "Backbone.traj_refine.mlp.3.weight",
+                 "Backbone.prob_decoder.mlp.3.weight", "MapEncoder.l2l_attn_layer.q.weight"):
+        grad = dict(model.named_parameters())[name].grad
+        assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0, name
+
+
+def test_interaction_loss_is_finite(interaction_batch):
+    torch.manual_seed(0)
+    model = HPNet("interaction", **SMALL)
+    terms = model.loss(interaction_batch)
+    assert set(terms) == {"propose", "refine", "total"} and torch.isfinite(terms["total"])
+    terms["total"].backward()
+    assert model.Backbone.traj_refine.mlp[3].weight.grad.abs().sum() > 0
+
+
+def test_reachable_hops_are_boolean_matrix_powers():
+    rng = np.random.default_rng(0)
+    edges = rng.integers(0, 12, size=(2, 20))
+    adjacency = np.zeros((12, 12), dtype=int)
+    adjacency[edges[0], edges[1]] = 1
+    power = np.eye(12, dtype=int)
+    for hop, pairs in enumerate(reachable(torch.as_tensor(edges), 4, 12), start=1):
+        power = (power @ adjacency > 0).astype(int)
+        assert pairs.tolist() == [list(r) for r in np.argwhere(power).T], hop
+
+
+def test_checkpoints_load_strictly(tmp_path):
+    from fsn_plugin.io import CheckpointError
+
+    torch.manual_seed(0)
+    model = HPNet("argoverse", **SMALL)
+    torch.save({"state_dict": model.state_dict(), "hyper_parameters": {**SMALL, "lr": 3e-4, "T_max": 64}},
+               tmp_path / "epoch=63.ckpt")
+    loaded = load_hpnet_checkpoint(tmp_path / "epoch=63.ckpt")
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values()))
+    torch.save({"state_dict": {"Backbone.mode_tokens.weight": torch.zeros(6, 16)}}, tmp_path / "partial.ckpt")
+    with pytest.raises(CheckpointError, match=r"partial.ckpt: not an HPNet \(argoverse\) state_dict"):
+        load_hpnet_checkpoint(tmp_path / "partial.ckpt")
+
+
+# ------------------------------------------------------------------ the official checkout (FSN_HPNET_REPO)
+
+@pytest.fixture(scope="module")
+def official_repo():
+    repo = os.environ.get("FSN_HPNET_REPO")
+    if not repo:
+        pytest.skip("set FSN_HPNET_REPO to an official HPNet checkout to test against it")
+    pytest.importorskip("lightning")
+    return repo
+
+
+def _perturbed(module, seed: int = 1):
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=generator))
+    return module
+
+
+def _double(batch):
+    batch = batch.clone()
+    for store in batch.stores:
+        for key, value in store.items():
+            if torch.is_tensor(value) and value.is_floating_point():
+                store[key] = value.double()
+    return batch
+
+
+def test_official_checkout_imports_in_isolation(official_repo):
+    from fsn_hpnet.official import TOP_LEVEL, import_official
+
+    hpnet = import_official(official_repo, "argoverse")
+    interaction = import_official(official_repo, "interaction")
+    assert not set(TOP_LEVEL) & set(sys.modules) and "argoverse" not in sys.modules
+    assert hpnet.HPNet.__module__ == "fsn_hpnet_official_argoverse.model.HPNet"
+    assert interaction.Backbone is not hpnet.Backbone
+    model = hpnet.HPNet(**__import__("fsn_hpnet.official").official.official_hparams("argoverse", **SMALL))
+    assert type(pickle.loads(pickle.dumps(model))).__name__ == "HPNet"
+
+
+@pytest.mark.parametrize("variant", ["argoverse", "interaction"])
+def test_official_and_ours_give_the_same_outputs_and_loss(official_repo, variant, av1_batch, interaction_batch):
+    from fsn_hpnet.official import import_official, official_hparams
+
+    batch = av1_batch if variant == "argoverse" else interaction_batch
+    torch.manual_seed(0)
+    theirs = _perturbed(import_official(official_repo, variant).HPNet(**official_hparams(variant, hidden_dim=32))).eval()
+    theirs.log = lambda *args, **kwargs: None
+    ours = HPNet(variant, hidden_dim=32).eval()
+    ours.load_state_dict(theirs.state_dict(), strict=True)
+    with torch.no_grad():
+        a, b = ours(batch), theirs(batch.clone())
+        for x, y in zip(a, b):  # float32: equal up to rounding at the outputs' scale
+            assert (x - y).abs().max() <= 1e-5 * max(1.0, y.abs().max().item())
+        assert torch.allclose(ours.loss(batch)["total"], theirs.training_step(batch.clone(), 0), rtol=1e-5)
+        ours.double(), theirs.double()
+        wide = _double(batch)
+        for x, y in zip(ours(wide), theirs(wide.clone())):  # float64: the same function
+            assert (x - y).abs().max() < 1e-5
