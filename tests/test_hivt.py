@@ -4,6 +4,7 @@ import os
 import pickle
 import shutil
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -125,6 +126,22 @@ def test_checkpoints_load_strictly(tmp_path):
         load_hivt_checkpoint(tmp_path / "broken.ckpt")
 
 
+def test_import_official_names_what_is_wrong_with_the_checkout(tmp_path):
+    from fsn_hivt.official import OfficialHiVTError, import_official
+
+    with pytest.raises(OfficialHiVTError, match="not a HiVT checkout"):
+        import_official(tmp_path)
+    pytest.importorskip("lightning")
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "__init__.py").write_text("")
+    (tmp_path / "models" / "hivt.py").write_text("raise RuntimeError('a broken checkout')\n")
+    (tmp_path / "utils.py").write_text("")
+    path = list(sys.path)
+    with pytest.raises(OfficialHiVTError, match="importing models.hivt failed: RuntimeError..a broken checkout"):
+        import_official(tmp_path)
+    assert sys.path == path and not {"models", "utils", "argoverse"} & set(sys.modules)
+
+
 @pytest.fixture(scope="module")
 def official():
     repo = os.environ.get("FSN_HIVT_REPO")
@@ -179,19 +196,22 @@ def round_trip(hivt, scene) -> None:
     assert type(pickle.loads(pickle.dumps(sample))) is hivt.TemporalData
 
 
-def test_official_objects_pickle_and_a_second_checkout_keeps_the_first(official, hivt_batch, tmp_path):
+def test_official_objects_pickle_and_more_checkouts_keep_the_first(official, hivt_batch, tmp_path):
     from fsn_hivt.official import import_official
 
     scene = Batch.from_data_list([hivt_batch.get_example(0)])
     round_trip(official, scene)
-    copy = tmp_path / "HiVT-copy"
-    shutil.copytree(official.repo, copy, ignore=shutil.ignore_patterns("checkpoints", "assets", ".git"))
-    second = import_official(copy)
-    assert second.HiVT is not official.HiVT and second.HiVT.__module__ != official.HiVT.__module__
-    assert sys.modules[official.HiVT.__module__].HiVT is official.HiVT
-    assert sys.modules[second.HiVT.__module__].HiVT is second.HiVT
-    round_trip(second, scene)
-    round_trip(official, scene)
+    copies = [tmp_path / f"HiVT-copy{i}" for i in range(2)]
+    for copy in copies:
+        shutil.copytree(official.repo, copy, ignore=shutil.ignore_patterns("checkpoints", "assets", ".git"))
+    with ThreadPoolExecutor(2) as pool:  # two imports at once
+        others = list(pool.map(import_official, copies))
+    for hivt, copy in zip([official, *others], [official.repo, *copies]):
+        assert sys.modules[hivt.HiVT.__module__].HiVT is hivt.HiVT
+        assert Path(sys.modules[hivt.HiVT.__module__].__file__) == copy / "models" / "hivt.py"
+    assert len({hivt.package for hivt in [official, *others]}) == 3
+    for hivt in [*others, official]:
+        round_trip(hivt, scene)
 
 
 def test_official_and_ours_give_the_same_outputs(official, hivt_batch, tmp_path):

@@ -32,6 +32,7 @@ import hashlib
 import importlib
 import inspect
 import sys
+import threading
 import types
 from pathlib import Path
 
@@ -39,6 +40,7 @@ TOP_LEVEL = ("models", "utils", "losses", "metrics", "datasets")
 _PRIVATE = "fsn_hivt_official"
 _MAP_API = "argoverse.map_representation.map_api"
 _IMPORTED: dict[Path, types.SimpleNamespace] = {}
+_LOCK = threading.Lock()  # one checkout at a time moves the public module names
 
 
 class OfficialHiVTError(ImportError):
@@ -198,10 +200,15 @@ def import_official(repo: str | Path) -> types.SimpleNamespace:
     repo = Path(repo).resolve()
     if not (repo / "models" / "hivt.py").is_file() or not (repo / "utils.py").is_file():
         raise OfficialHiVTError(f"{repo}: not a HiVT checkout (no models/hivt.py and utils.py)")
-    if repo in _IMPORTED:
+    with _LOCK:
+        if repo not in _IMPORTED:
+            _IMPORTED[repo] = _import(repo)
         return _IMPORTED[repo]
-    saved = {name: module for name, module in sys.modules.items()
-             if name in TOP_LEVEL or name.split(".")[0] in TOP_LEVEL}
+
+
+def _import(repo: Path) -> types.SimpleNamespace:
+    """The work of :func:`import_official` (under its lock)."""
+    saved = {name: module for name, module in list(sys.modules.items()) if name.split(".")[0] in TOP_LEVEL}
     for name in saved:
         del sys.modules[name]
     added = {**_lightning_alias(), **_argoverse_placeholder()}
@@ -212,13 +219,13 @@ def import_official(repo: str | Path) -> types.SimpleNamespace:
         hivt = importlib.import_module(entry)
         entry = "datasets.argoverse_v1_dataset"
         dataset = importlib.import_module(entry)
-        imported = {name: module for name, module in sys.modules.items()
+        imported = {name: module for name, module in list(sys.modules.items())
                     if name.split(".")[0] in TOP_LEVEL and repo in Path(getattr(module, "__file__", "") or "/").parents}
     except Exception as error:
         raise OfficialHiVTError(f"{repo}: importing {entry} failed: {error!r}") from error
     finally:
         sys.path.remove(str(repo))
-        for name in [n for n in sys.modules if n in TOP_LEVEL or n.split(".")[0] in TOP_LEVEL]:
+        for name in [n for n in list(sys.modules) if n.split(".")[0] in TOP_LEVEL]:
             del sys.modules[name]
         sys.modules.update(saved)
         for name in added:
@@ -229,12 +236,9 @@ def import_official(repo: str | Path) -> types.SimpleNamespace:
     _fix_temporal_layer(imported["models.local_encoder"])
     _fix_no_rotation(hivt)
     _fix_parallel(imported["models.local_encoder"])
-    namespace = types.SimpleNamespace(HiVT=hivt.HiVT, TemporalData=imported["utils"].TemporalData,
-                                      process_argoverse=dataset.process_argoverse, models=imported["models"],
-                                      utils=imported["utils"], datasets=imported["datasets"], package=package,
-                                      repo=repo)
-    _IMPORTED[repo] = namespace
-    return namespace
+    return types.SimpleNamespace(HiVT=hivt.HiVT, TemporalData=imported["utils"].TemporalData,
+                                 process_argoverse=dataset.process_argoverse, models=imported["models"],
+                                 utils=imported["utils"], datasets=imported["datasets"], package=package, repo=repo)
 
 
 def official_hparams(embed_dim: int = 64, **overrides) -> dict:
