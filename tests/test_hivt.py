@@ -70,6 +70,21 @@ def test_transform_frames_and_masks(av1_scenes, hivt_batch):
     assert hivt_batch.lane_actor_index[1].max() < hivt_batch.num_nodes
 
 
+def test_official_arithmetic_takes_the_scene_angle_from_float32_city_coordinates(av1_scenes):
+    for scene in av1_scenes:
+        av = scene.positions[scene.av_index]
+        official = hivt_transform(scene, {**OPTIONS, "official_arithmetic": True})
+        now, before = (torch.tensor(av[t], dtype=torch.float32) for t in (19, 18))
+        assert torch.equal(official.origin[0], now)
+        assert torch.equal(official.theta, torch.atan2(*(now - before).flip(0)))
+        default = hivt_transform(scene, OPTIONS)
+        assert float(default.theta) == pytest.approx(float(np.arctan2(*(av[19] - av[18])[::-1])), abs=1e-6)
+    # in 2.csv the AV moves 0.3 mm in its last step: float32 rounding turns its heading by 0.26 rad
+    gap = float(hivt_transform(av1_scenes[1], {**OPTIONS, "official_arithmetic": True}).theta
+                - hivt_transform(av1_scenes[1], OPTIONS).theta)
+    assert av1_scenes[1].scene_id == "2" and abs(gap) > 0.2
+
+
 def test_official_arithmetic_option_is_a_bool(av1_scenes):
     with pytest.raises(ValueError, match="model option official_arithmetic: expected true or false, got 'yes'"):
         hivt_transform(av1_scenes[0], {**OPTIONS, "official_arithmetic": "yes"})
