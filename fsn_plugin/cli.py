@@ -85,6 +85,8 @@ def cmd_plugins(args) -> None:
 def cmd_prepare(args) -> None:
     from fsn_plugin.data.cache import make_reader, prepare
 
+    if args.format != "argoverse2" and not args.map_dir:  # Argoverse 2 scenarios carry their own maps
+        raise DataError(args.input, "missing map directory", f"{args.format} needs --map-dir")
     options = {"map_dir": args.map_dir} if args.map_dir else {}
     reader = make_reader(args.format, **options)
     prepare(reader, reader.files(args.input), args.out, workers=args.workers, lenient=args.lenient,

@@ -143,3 +143,10 @@ def test_no_progress_frames_unless_stdout_is_a_terminal(synthetic_data, tmp_path
     monkeypatch.setattr(sys.stdout, "isatty", lambda: True)  # a terminal: the bar is drawn (on stderr)
     prepare(reader, files, tmp_path / "b", progress=True)
     assert "prepare b" in capsys.readouterr().err
+
+
+def test_prepare_without_the_maps_it_needs_is_one_line(tmp_path, capsys):
+    assert main(["data", "prepare", "--format", "interaction", "--input", str(tmp_path), "--out",
+                 str(tmp_path / "cache")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"fsn: error: {tmp_path}: missing map directory: interaction needs --map-dir"

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fsn_plugin.cli import main
 from fsn_plugin.data.argoverse1 import Argoverse1Reader
 from fsn_plugin.data.cache import SceneCache, make_reader, prepare
 from fsn_plugin.data.interaction import InteractionReader
@@ -482,7 +483,8 @@ INTERACTION_TRACK_DAMAGE = [
 
 
 @pytest.mark.parametrize("edit, reason, where", INTERACTION_TRACK_DAMAGE)
-def test_interaction_bad_track_file_is_named_or_skipped_and_counted(interaction_real, tmp_path, edit, reason, where):
+def test_interaction_bad_track_file_is_named_or_skipped_and_counted(interaction_real, tmp_path, capsys, edit, reason,
+                                                                    where):
     good, reader = interaction_real
     bad = good.with_name("vehicle_tracks_001.csv")
     shutil.copy(good, bad)
@@ -495,6 +497,12 @@ def test_interaction_bad_track_file_is_named_or_skipped_and_counted(interaction_
     summary = prepare(reader, [good, bad], tmp_path / "cache", lenient=True, progress=False, log=lambda m: None)
     assert summary.kept == 7 and dict(summary.skipped) == {reason: 1}  # 7 windows of 40 frames in 1..100
     assert len(SceneCache(tmp_path / "cache")) == 7
+    command = ["data", "prepare", "--format", "interaction", "--input", str(good.parents[1]), "--map-dir",
+               str(reader.map_dir), "--out", str(tmp_path / "cli-cache"), "--quiet"]
+    assert main(command) == 2  # strict at the command line: one line, exit code 2
+    assert capsys.readouterr().err.strip() == f"fsn: error: {message}"
+    assert main(command + ["--lenient"]) == 0
+    assert f"8 records read, 7 kept, 1 skipped ({reason}: 1)" in capsys.readouterr().out
 
 
 def test_interaction_location_without_a_map_is_skipped_in_lenient_runs(interaction_real, tmp_path):
