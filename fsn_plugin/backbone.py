@@ -41,6 +41,9 @@ class BackboneView:
             raise PluginError(f"fsn_spec: must return an AdapterSpec, got {type(self.spec).__name__}")
         self.latent_module = submodule(model, self.spec.latent_path, "latent_path")
         self.decoder = submodule(model, self.spec.decoder_path, "decoder_path")
+        if not self.spec.agent_separable and not self.manager.hook.fsn_select_output.get_hookimpls():
+            raise PluginError(f"adapter {self.manager.name!r}: a decoder declared not agent-separable needs "
+                              "the fsn_select_output hook")
         self.attached = False
         self.attach()
 
@@ -71,10 +74,12 @@ class BackboneView:
         (the forward runs whole; read them with ``captured(recording)``)."""
         return self.recording(stop=False).active()
 
-    @staticmethod
-    def captured(recording: Recording) -> tuple[Tensor, DecoderCall]:
-        """The latent [N, D] and decoder call a recording holds."""
-        return recording["latent"], recording["decoder"]
+    def captured(self, recording: Recording, batch: Any) -> tuple[Tensor, DecoderCall]:
+        """The latent [N, D] (reduced by ``fsn_latent`` where the adapter has it) and decoder call a
+        recording of a forward on ``batch`` holds."""
+        raw = recording["latent"]
+        latent = self.manager.hook.fsn_latent(model=self.model, batch=batch, captured=raw)
+        return (raw if latent is None else latent), recording["decoder"]
 
     def encode(self, batch: Any) -> tuple[Tensor, DecoderCall]:
         """Run the backbone up to its decoder; return the latent [N, D] and the decoder call."""
@@ -84,15 +89,16 @@ class BackboneView:
                 self.model(batch if isinstance(batch, Tensor) else copy.copy(batch))  # a forward may edit its batch
             except StopForward:
                 pass
-        return self.captured(recording)
+        return self.captured(recording, batch)
 
-    def backbone_output(self, batch: Any) -> tuple[Any, Tensor]:
-        """The backbone's own decoder output on ``batch`` and the agents [N] it covers."""
+    def decoder_output(self, batch: Any) -> tuple[Any, Tensor]:
+        """The backbone's decoder output on ``batch`` (re-run from the recorded call) and the agents [N]."""
         latent, call = self.encode(batch)
         return self.decoder(*call.args, **call.kwargs), torch.arange(latent.shape[0], device=latent.device)
 
     def training_loss(self, batch: Any, horizon: int, forward: nn.Module | None = None) -> dict[str, Tensor]:
-        """The backbone's own loss ``{"reg", "cls", "total"}`` on ``batch``, through its forward.
+        """The backbone's own loss ``{"reg", "cls", "total"}`` on ``batch``, through its forward
+        (``fsn_backbone_loss`` on the model's output where the adapter has it, else ``fsn_loss`` on it).
 
         Args:
             forward: what to call instead of the backbone (its DDP wrapper, say: gradients are then
@@ -100,13 +106,19 @@ class BackboneView:
         """
         with self.observe() as recording:
             output = (forward or self.model)(batch if isinstance(batch, Tensor) else copy.copy(batch))
-        latent, _ = self.captured(recording)
-        terms = self.loss(batch, output, torch.arange(latent.shape[0], device=latent.device), horizon)
+        terms = self.manager.hook.fsn_backbone_loss(model=self.model, batch=batch, output=output, horizon=horizon)
+        if terms is None:
+            latent, _ = self.captured(recording, batch)
+            terms = self.loss(batch, output, torch.arange(latent.shape[0], device=latent.device), horizon)
         return {**terms, "total": terms["reg"] + terms["cls"]}
 
     def backbone_prediction(self, batch: Any) -> Prediction:
-        """The backbone's own prediction of every agent (the IT / IR baselines)."""
-        return self.prediction(batch, *self.backbone_output(batch))
+        """The backbone's own prediction of every agent (the IT / IR baselines): from its forward's output
+        through ``fsn_backbone_prediction`` where the adapter has it, else from its decoder's output."""
+        if self.manager.hook.fsn_backbone_prediction.get_hookimpls():
+            output = self.model(batch if isinstance(batch, Tensor) else copy.copy(batch))
+            return self.manager.hook.fsn_backbone_prediction(model=self.model, batch=batch, output=output)
+        return self.prediction(batch, *self.decoder_output(batch))
 
     # ---------------------------------------------------------------- the adapter's hooks, bound
 
@@ -119,6 +131,37 @@ class BackboneView:
 
     def select(self, call: DecoderCall, index: Tensor) -> DecoderCall:
         return self.manager.hook.fsn_select_agents(model=self.model, call=call, index=index)
+
+    def select_output(self, output: Any, index: Tensor) -> Any:
+        return self.manager.hook.fsn_select_output(model=self.model, output=output, index=index)
+
+    def routing(self) -> tuple:
+        """How the bank cuts a run down to some agents: ``(select, select_output)``, the second None for
+        an agent-separable decoder (it then runs on the routed agents only)."""
+        return self.select, (None if self.spec.agent_separable else self.select_output)
+
+    def kl_features(self, features: Tensor) -> Tensor:
+        """A sub-decoder's hidden feature, agents first ([n, ..., D])."""
+        laid = self.manager.hook.fsn_kl_features(model=self.model, features=features)
+        return features.movedim(self.spec.feature_agent_dim, 0) if laid is None else laid
+
+    @torch.no_grad()
+    def warm_start(self, decoder: nn.Module, horizon: int) -> None:
+        """Start ``decoder`` (built for ``horizon`` steps) from the backbone's trained decoder:
+        ``fsn_warm_start`` where the adapter has it, else tensors of equal shape are copied and an output
+        layer with fewer rows takes the leading rows (its first steps when outputs are laid out step by
+        step, as HiVT's and the example's are); other tensors keep their fresh initialisation."""
+        if self.manager.hook.fsn_warm_start(model=self.model, decoder=decoder, horizon=horizon):
+            return
+        source = self.decoder.state_dict()
+        for key, value in decoder.state_dict().items():
+            src = source.get(key)
+            if src is None or src.dim() != value.dim():
+                continue
+            if src.shape == value.shape:
+                value.copy_(src)
+            elif value.dim() and src.shape[1:] == value.shape[1:] and src.shape[0] >= value.shape[0]:
+                value.copy_(src[: value.shape[0]])
 
     def targets(self, batch: Any) -> Target:
         return self.manager.hook.fsn_targets(model=self.model, batch=batch)

@@ -133,6 +133,101 @@ def fsn_loss(model, batch, output, index, horizon):
     """
 
 
+# ---------------------------------------------------------------- adapter hooks: optional (contract v2)
+# Each has a default that serves a backbone whose model output is its decoder's output, whose latent module
+# outputs [N, D] and whose decoder is agent-separable (HiVT, the example). Two-stage backbones (HPNet)
+# implement them.
+
+
+@hookspec(firstresult=True)
+def fsn_latent(model, batch, captured):
+    """Reduce what the latent module output to the per-agent latent the APM reads.
+
+    Args:
+        model: the backbone.
+        batch: the backbone's batch.
+        captured: the latent module's output (HPNet: tokens [N·H·K, D], one per agent, historical step
+            and mode).
+
+    Returns:
+        [N, D] tensor, one row per agent of the batch. Default: ``captured`` itself.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_kl_features(model, features):
+    """Lay out the hidden feature captured inside a sub-decoder (``AdapterSpec.feature_path``) agents first.
+
+    Args:
+        model: the backbone.
+        features: the feature module's output for the n agents a sub-decoder ran for.
+
+    Returns:
+        [n, ..., D] tensor; KL compares softmaxes over the last dimension. Default: the agent dimension
+        ``AdapterSpec.feature_agent_dim`` moved to the front.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_backbone_prediction(model, batch, output):
+    """The backbone's own prediction from its forward's output, for a model that post-processes its
+    decoder's output (a refinement stage, say): the IT and IR baselines are read from this.
+
+    Args:
+        model: the backbone.
+        batch: the backbone's batch.
+        output: what ``model(batch)`` returned.
+
+    Returns:
+        :class:`~fsn_plugin.types.Prediction` of all N agents (frame of ``fsn_targets``). Default: the
+        model's output is its decoder's output, read by ``fsn_prediction``.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_backbone_loss(model, batch, output, horizon):
+    """The backbone's own training loss on its forward's output (the IT / IR trainings), for a model whose
+    output is not its decoder's.
+
+    Args:
+        model: the backbone. batch: its batch. output: what ``model(batch)`` returned.
+        horizon: f, the steps the model predicts.
+
+    Returns:
+        ``{"reg": scalar, "cls": scalar}``. Default: ``fsn_loss`` on the decoder output.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_select_output(model, output, index):
+    """Cut a decoder output of all N agents down to some agents; required when the decoder is not
+    agent-separable (``AdapterSpec.agent_separable=False``: the bank then runs the full call and keeps
+    the rows it needs).
+
+    Args:
+        model: the backbone. output: a decoder output for all N agents.
+        index: [n] long, the agents to keep, in this order.
+
+    Returns:
+        The decoder output form for those n agents.
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_warm_start(model, decoder, horizon):
+    """Initialise one sub-decoder of the bank from the backbone's trained decoder.
+
+    Args:
+        model: the backbone (its decoder is ``AdapterSpec.decoder_path``).
+        decoder: the sub-decoder built by ``fsn_build_decoder`` for ``horizon`` steps (edit in place).
+        horizon: its steps f.
+
+    Returns:
+        True when done. Default: tensors of equal shape are copied and an output layer with fewer rows
+        takes the leading rows (its first steps, for outputs laid out step by step).
+    """
+
+
 # ---------------------------------------------------------------- adapter hooks: the protocol
 
 

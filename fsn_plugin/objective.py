@@ -47,7 +47,7 @@ def fsn_losses(fsn: FlexiSteps, batch, labels: Tensor | None, latent: Tensor, ca
         groups = [bank.run(f, call, everyone) for f in bank.horizons]
     else:
         wanted = fsn.apm.predict(latent) if route == "apm" else labels
-        groups = bank(torch.where(wanted > 0, wanted, bank.horizons[-1]), call, view.select)
+        groups = bank(torch.where(wanted > 0, wanted, bank.horizons[-1]), call, *view.routing())
     reg = cls = latent.new_zeros(())
     routed = sum(len(g.index) for g in groups)
     for group in groups:
@@ -61,10 +61,9 @@ def fsn_losses(fsn: FlexiSteps, batch, labels: Tensor | None, latent: Tensor, ca
     return {"reg": reg, "cls": cls, "dd": reg + cls, "kl": kl, "apm": apm, "total": total}
 
 
-def _features(fsn: FlexiSteps, group: RoutedGroup, rows: Tensor) -> Tensor:
-    """Hidden features of the group's agents at positions ``rows`` of its index, agents first."""
-    dim = fsn.spec.feature_agent_dim
-    return group.features.index_select(dim, rows).movedim(dim, 0)
+def _features(group: RoutedGroup, rows: Tensor) -> Tensor:
+    """Hidden features [n, ..., D] of the group's agents at positions ``rows`` of its index."""
+    return group.features.index_select(0, rows)
 
 
 def kl_term(fsn: FlexiSteps, call: DecoderCall, groups: Sequence[RoutedGroup], labels: Tensor,
@@ -83,11 +82,10 @@ def kl_term(fsn: FlexiSteps, call: DecoderCall, groups: Sequence[RoutedGroup], l
             rows = torch.nonzero(teacher_h == f).squeeze(1)
             agents = group.index[rows]
             if f in ran:
-                teacher = _features(fsn, ran[f], agents)
+                teacher = _features(ran[f], agents)
             else:
                 with torch.no_grad():
-                    teacher = _features(fsn, bank.run(f, fsn.backbone.select(call, agents), agents),
-                                        torch.arange(len(agents), device=agents.device))
-            total = total + kl_distillation(_features(fsn, group, rows), teacher, temperature) * len(rows)
+                    teacher = bank.run_agents(f, call, agents, len(labels), *fsn.backbone.routing()).features
+            total = total + kl_distillation(_features(group, rows), teacher, temperature) * len(rows)
             count += len(rows)
     return total / max(count, 1)

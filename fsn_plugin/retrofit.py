@@ -74,7 +74,7 @@ class FlexiSteps(nn.Module):
                 raise ValueError(f"{name}: {values} must lie in 1..{spec.future_steps}, the backbone's horizon")
         self.backbone, self.spec = view, spec  # plain attributes: the backbone is referenced, not owned
         self.apm = APMHead(spec.latent_dim, horizons, hidden=apm_hidden)
-        self.bank = DynamicDecoderBank(view.build_decoder, bank_horizons, spec.feature_path)
+        self.bank = DynamicDecoderBank(view.build_decoder, bank_horizons, spec.feature_path, view.kl_features)
 
     def remove(self) -> None:
         """Take FSN's hooks off the backbone; this FlexiSteps cannot capture until ``backbone.attach()``."""
@@ -86,24 +86,10 @@ class FlexiSteps(nn.Module):
     def __exit__(self, *exc) -> None:
         self.remove()
 
-    @torch.no_grad()
     def warm_start_bank(self) -> None:
-        """Start every sub-decoder from the backbone's own decoder.
-
-        Tensors of the same shape are copied; an output layer with fewer rows (a shorter horizon) takes
-        the leading rows, which are its first steps when outputs are laid out step by step (true of HiVT's
-        and the example's decoders). Other tensors keep their fresh initialisation.
-        """
-        source = self.backbone.decoder.state_dict()
-        for decoder in self.bank.decoders.values():
-            for key, value in decoder.state_dict().items():
-                src = source.get(key)
-                if src is None or src.dim() != value.dim():
-                    continue
-                if src.shape == value.shape:
-                    value.copy_(src)
-                elif value.dim() and src.shape[1:] == value.shape[1:] and src.shape[0] >= value.shape[0]:
-                    value.copy_(src[: value.shape[0]])
+        """Start every sub-decoder from the backbone's own decoder (:meth:`BackboneView.warm_start`)."""
+        for f, decoder in self.bank.decoders.items():
+            self.backbone.warm_start(decoder, int(f))
 
     # ------------------------------------------------------------------ inference
 
@@ -127,7 +113,7 @@ class FlexiSteps(nn.Module):
     def decode(self, batch: Any, latent: Tensor, call: DecoderCall, horizon: int | Tensor | None = None) -> FSNOutput:
         """The bank and APM on an already captured latent and decoder call."""
         requested = self.requested(latent, horizon)
-        groups = self.bank(requested, call, self.backbone.select)
+        groups = self.bank(requested, call, *self.backbone.routing())
         return FSNOutput(self.assemble(batch, groups, requested), requested, groups, latent, self.apm(latent))
 
     def assemble(self, batch: Any, groups: Sequence[RoutedGroup], requested: Tensor) -> Prediction:
@@ -142,7 +128,8 @@ class FlexiSteps(nn.Module):
             traj[group.index, :, : part.traj.shape[2]] = part.traj
             logits[group.index] = part.logits
         past = torch.arange(steps, device=requested.device) >= requested[:, None]  # [N, F]
-        return Prediction(traj.masked_fill(past[:, None, :, None], float("nan")), logits, requested)
+        return Prediction(traj.masked_fill(past[:, None, :, None], float("nan")), logits, requested,
+                          scores=self.spec.mode_scores)
 
     # ------------------------------------------------------------------ training
 
@@ -160,7 +147,7 @@ class FlexiSteps(nn.Module):
             captured: the recording of an :meth:`observe` block whose forward already ran (the mixin's
                 case); by default the backbone is run up to its decoder here.
         """
-        latent, call = self.backbone.captured(captured) if captured is not None else self.backbone.encode(batch)
+        latent, call = self.backbone.captured(captured, batch) if captured is not None else self.backbone.encode(batch)
         return fsn_losses(self, batch, labels, latent, call, **options)
 
 

@@ -77,17 +77,19 @@ def check_adapter(adapter: str | Any, model: nn.Module, batch: Any) -> None:
 
 
 def _check_inference(view: BackboneView, batch: Any) -> None:
-    spec, model = view.spec, view.model
+    spec, model, hook = view.spec, view.model, view.manager.hook
     with view.observe() as recording:  # the whole forward: a repeated decoder call is refused here
         own = model(copy.copy(batch))
-    latent, call = view.captured(recording)
+    latent, call = view.captured(recording, batch)
     output = view.decoder(*call.args, **call.kwargs)
-    _require(_close(own, output), "fsn_spec.decoder_path",
+    post_processed = bool(hook.fsn_backbone_prediction.get_hookimpls())
+    _require(post_processed or _close(own, output), "fsn_spec.decoder_path",
              f"re-running the captured call of {spec.decoder_path!r} must reproduce the model's own output "
-             f"(the model returned {_describe(own)}, the decoder {_describe(output)})")
+             f"(the model returned {_describe(own)}, the decoder {_describe(output)}); a model that "
+             "post-processes its decoder's output implements fsn_backbone_prediction")
     _require(isinstance(latent, Tensor) and latent.dim() == 2 and latent.shape[1] == spec.latent_dim,
-             "fsn_spec.latent_path", f"{spec.latent_path!r} must output the latent [N, D={spec.latent_dim}], "
-             f"got {_describe(latent)}")
+             "fsn_latent" if hook.fsn_latent.get_hookimpls() else "fsn_spec.latent_path",
+             f"the latent must be [N, D={spec.latent_dim}], got {_describe(latent)}")
     n = latent.shape[0]
     index = torch.arange(n, device=latent.device)
     target = view.targets(batch)
@@ -99,33 +101,77 @@ def _check_inference(view: BackboneView, batch: Any) -> None:
     _require(tuple(target.eval_mask.shape) == (n,) and tuple(target.scene.shape) == (n,), "fsn_targets",
              f"eval_mask and scene must be [N={n}], got {_shape(target.eval_mask)} and {_shape(target.scene)}")
     pred = view.prediction(batch, output, index)
-    _require(isinstance(pred, Prediction), "fsn_prediction", f"must return a Prediction, got {_describe(pred)}")
-    _require(tuple(pred.traj.shape) == (n, spec.num_modes, spec.future_steps, 2), "fsn_prediction",
-             f"traj must be [N={n}, K={spec.num_modes}, F={spec.future_steps}, 2], got {_shape(pred.traj)}")
-    _require(tuple(pred.logits.shape) == (n, spec.num_modes), "fsn_prediction",
-             f"logits must be [N={n}, K={spec.num_modes}], got {_shape(pred.logits)}")
+    _check_prediction(pred, "fsn_prediction", n, spec.future_steps, spec)
+    if post_processed:
+        _check_prediction(view.backbone_prediction(batch), "fsn_backbone_prediction", n, spec.future_steps, spec)
     some = torch.arange(0, n, 2, device=latent.device)
-    part_call = view.select(call, some)
-    part = view.prediction(batch, view.decoder(*part_call.args, **part_call.kwargs), some)
-    _require(_close(part.traj, pred.traj[some], atol=1e-4), "fsn_select_agents",
-             "the decoder on a selection of agents must give those agents' rows of the full output "
-             "(is the decoder agent-separable?)")
+    if spec.agent_separable:
+        part_call = view.select(call, some)
+        part = view.prediction(batch, view.decoder(*part_call.args, **part_call.kwargs), some)
+        _require(_close(part.traj, pred.traj[some], atol=1e-4), "fsn_select_agents",
+                 "the decoder on a selection of agents must give those agents' rows of the full output "
+                 "(if it attends across agents, declare AdapterSpec(agent_separable=False))")
+    else:
+        part = view.prediction(batch, view.select_output(output, some), some)
+        _require(_close(part.traj, pred.traj[some], atol=1e-6), "fsn_select_output",
+                 "the selected output must hold those agents' rows of the full output")
+    _check_bank_decoders(view, call, batch, index, pred)
+
+
+def _check_prediction(pred: Any, hook: str, n: int, steps: int, spec) -> None:
+    _require(isinstance(pred, Prediction), hook, f"must return a Prediction, got {_describe(pred)}")
+    _require(tuple(pred.traj.shape) == (n, spec.num_modes, steps, 2), hook,
+             f"traj must be [N={n}, K={spec.num_modes}, F={steps}, 2], got {_shape(pred.traj)}")
+    _require(tuple(pred.logits.shape) == (n, spec.num_modes), hook,
+             f"logits must be [N={n}, K={spec.num_modes}], got {_shape(pred.logits)}")
+    _require(pred.scores == spec.mode_scores, hook, f"Prediction(scores={pred.scores!r}) but the spec declares "
+             f"mode_scores={spec.mode_scores!r}")
+    if spec.mode_scores == "probs":
+        _require(bool(torch.allclose(pred.logits.sum(-1), torch.ones(n, device=pred.logits.device), atol=1e-4)),
+                 hook, "mode_scores='probs' but the scores of an agent do not sum to 1")
+
+
+def _check_bank_decoders(view: BackboneView, call, batch: Any, index: Tensor, pred: Prediction) -> None:
+    """A sub-decoder built for fewer steps predicts them; one built for F and warm-started reproduces the
+    backbone's decoder; the KL feature is laid out agents first."""
+    spec, n = view.spec, len(index)
     short = max(1, spec.future_steps // 3)
-    decoder = view.build_decoder(short).to(latent.device).eval()
+    decoder = view.build_decoder(short).to(index.device).eval()
     shorter = view.prediction(batch, decoder(*call.args, **call.kwargs), index)
     _require(tuple(shorter.traj.shape) == (n, spec.num_modes, short, 2), "fsn_build_decoder",
              f"a decoder built for {short} steps must predict {short} steps, got {_shape(shorter.traj)}")
+    full = view.build_decoder(spec.future_steps).to(index.device).eval()
+    view.warm_start(full, spec.future_steps)
     try:
-        decoder.get_submodule(spec.feature_path)
+        feature_module = full.get_submodule(spec.feature_path)
     except AttributeError:
         raise AdapterCheckError("fsn_spec.feature_path", f"the built decoder has no submodule "
                                 f"{spec.feature_path!r}") from None
+    seen = []
+    handle = feature_module.register_forward_hook(lambda module, args, out: seen.append(out))
+    try:
+        again = view.prediction(batch, full(*call.args, **call.kwargs), index)
+    finally:
+        handle.remove()
+    _require(_close(again.traj, pred.traj, atol=1e-4), "fsn_warm_start" if view.manager.hook.fsn_warm_start
+             .get_hookimpls() else "fsn_build_decoder", "a sub-decoder for F steps, warm-started from the "
+             "backbone, must reproduce the backbone's decoder")
+    features = view.kl_features(seen[0]) if seen else None
+    _require(isinstance(features, Tensor) and features.shape[0] == n, "fsn_kl_features" if view.manager.hook
+             .fsn_kl_features.get_hookimpls() else "fsn_spec.feature_agent_dim",
+             f"the KL feature laid out agents first must be [N={n}, ..., D], got {_describe(features)}")
 
 
 def _check_loss(view: BackboneView, batch: Any) -> None:
-    terms = view.loss(batch, *view.backbone_output(batch), view.spec.future_steps)
-    _require(isinstance(terms, Mapping) and {"reg", "cls"} <= set(terms), "fsn_loss",
+    terms = view.loss(batch, *view.decoder_output(batch), view.spec.future_steps)
+    _check_terms(terms, "fsn_loss")
+    if view.manager.hook.fsn_backbone_loss.get_hookimpls():
+        _check_terms(view.training_loss(batch, view.spec.future_steps), "fsn_backbone_loss")
+
+
+def _check_terms(terms: Any, hook: str) -> None:
+    _require(isinstance(terms, Mapping) and {"reg", "cls"} <= set(terms), hook,
              f"must return {{'reg', 'cls'}}, got {_describe(terms)}")
     total = terms["reg"] + terms["cls"]
     _require(isinstance(total, Tensor) and total.dim() == 0 and bool(torch.isfinite(total)) and total.requires_grad,
-             "fsn_loss", f"reg + cls must be a finite scalar with grad, got {_describe(total)} = {total}")
+             hook, f"reg + cls must be a finite scalar with grad, got {_describe(total)} = {total}")

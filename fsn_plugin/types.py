@@ -26,6 +26,10 @@ class AdapterSpec:
         repeated_calls: what it means when the latent module or the decoder runs more than once in
             one forward: ``error`` (the default: the capture refuses it), ``first`` or ``last`` (FSN
             reads that call).
+        agent_separable: whether the decoder, run on some agents, gives those agents' rows of its run
+            on all (False: the bank runs the full call and keeps rows with ``fsn_select_output``).
+        mode_scores: what ``Prediction.logits`` holds: ``logits`` (softmax gives the probabilities),
+            ``probs`` (already probabilities) or ``none`` (no mode scores: uniform).
     """
 
     latent_path: str
@@ -36,6 +40,8 @@ class AdapterSpec:
     num_modes: int
     feature_agent_dim: int = 0
     repeated_calls: str = "error"
+    agent_separable: bool = True
+    mode_scores: str = "logits"
 
 
 class DecoderCall(NamedTuple):
@@ -89,16 +95,25 @@ class Prediction(_TensorFields):
 
     Attributes:
         traj: [N, K, T, 2] positions (m); steps past an agent's horizon are NaN.
-        logits: [N, K] mode scores; ``probs`` is their softmax.
+        logits: [N, K] mode scores, of the kind ``scores`` says.
         horizon: [N] long, the steps each agent was predicted for (<= T).
+        scores: ``logits`` (``probs`` is their softmax), ``probs`` (``logits`` are probabilities already)
+            or ``none`` (no mode scores: ``probs`` is uniform); an adapter passes its
+            ``AdapterSpec.mode_scores``.
     """
 
     traj: Tensor
     logits: Tensor
     horizon: Tensor
+    scores: str = "logits"
 
     @property
     def probs(self) -> Tensor:
+        """[N, K] mode probabilities."""
+        if self.scores == "probs":
+            return self.logits
+        if self.scores == "none":
+            return torch.full_like(self.logits, 1.0 / self.logits.shape[-1])
         return self.logits.softmax(-1)
 
 

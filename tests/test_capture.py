@@ -66,7 +66,7 @@ def test_an_encode_nested_in_observe_keeps_both_records():
     with fsn.fsn.observe() as outer:
         model(tiny_batch(3))
         inner_latent, _ = fsn.fsn.backbone.encode(tiny_batch(7))
-    latent, call = fsn.fsn.backbone.captured(outer)
+    latent, call = fsn.fsn.backbone.captured(outer, None)
     assert latent.shape[0] == 3 and call.args[0].shape[0] == 3 and inner_latent.shape[0] == 7
 
 
@@ -91,7 +91,7 @@ def test_a_repeated_decoder_is_refused_unless_declared():
         with fsn.fsn.observe() as seen:
             model(tiny_batch(4))
         assert torch.allclose(call.args[0], latent + shift)
-        assert torch.allclose(fsn.fsn.backbone.captured(seen)[1].args[0], latent + shift)
+        assert torch.allclose(fsn.fsn.backbone.captured(seen, None)[1].args[0], latent + shift)
         fsn.remove()
     check_adapter(adapter("last"), model, tiny_batch(4))  # the model's output is the last call's
 

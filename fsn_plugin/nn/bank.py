@@ -22,7 +22,7 @@ class RoutedGroup:
         horizon: the sub-decoder's horizon f (a bank entry).
         index: [n] long, the agents (rows of the batch) it ran for.
         output: the sub-decoder's output for them (the backbone's decoder output form).
-        features: the hidden feature captured inside the sub-decoder (agent dim as the adapter says).
+        features: [n, ..., D] the hidden feature captured inside the sub-decoder, agents first.
     """
 
     horizon: int
@@ -41,14 +41,15 @@ class DynamicDecoderBank(nn.Module):
             rounds up to the next bank entry.
         feature_path: dotted name of the submodule inside each sub-decoder whose output is kept as
             the group's hidden feature (for the KL term), or None.
+        layout: turns that output into [n, ..., D], agents first (default: as it is).
     """
 
     def __init__(self, factory: Callable[[int], nn.Module], horizons: Sequence[int],
-                 feature_path: str | None = None) -> None:
+                 feature_path: str | None = None, layout: Callable[[Tensor], Tensor] | None = None) -> None:
         super().__init__()
         self.horizons = tuple(sorted(horizons))
         self.decoders = nn.ModuleDict({str(f): factory(f) for f in self.horizons})
-        self.feature_path = feature_path
+        self.feature_path, self.layout = feature_path, layout
         if feature_path:
             for f, decoder in self.decoders.items():
                 try:
@@ -69,23 +70,36 @@ class DynamicDecoderBank(nn.Module):
         recording = Recording({"features": decoder.get_submodule(self.feature_path)}, owner="fsn_spec.feature_path")
         with recording.active():
             output = decoder(*call.args, **call.kwargs)
-        return RoutedGroup(horizon, index, output, recording["features"])
+        features = recording["features"]
+        return RoutedGroup(horizon, index, output, self.layout(features) if self.layout else features)
 
-    def forward(self, horizon: Tensor, call: DecoderCall,
-                select: Callable[[DecoderCall, Tensor], DecoderCall]) -> list[RoutedGroup]:
-        """Route agents to sub-decoders; each chosen sub-decoder runs once, on its agents only.
+    def run_agents(self, horizon: int, call: DecoderCall, index: Tensor, n: int,
+                   select: Callable[[DecoderCall, Tensor], DecoderCall],
+                   select_output: Callable[[Any, Tensor], Any] | None = None) -> RoutedGroup:
+        """Sub-decoder ``horizon`` for the agents ``index`` [m] of a call of ``n`` agents (see :meth:`forward`)."""
+        if index.numel() == n:
+            return self.run(horizon, call, index)
+        if select_output is None:
+            return self.run(horizon, select(call, index), index)
+        full = self.run(horizon, call, torch.arange(n, device=index.device))
+        return RoutedGroup(horizon, index, select_output(full.output, index),
+                           None if full.features is None else full.features[index])
+
+    def forward(self, horizon: Tensor, call: DecoderCall, select: Callable[[DecoderCall, Tensor], DecoderCall],
+                select_output: Callable[[Any, Tensor], Any] | None = None) -> list[RoutedGroup]:
+        """Route agents to sub-decoders; each chosen sub-decoder runs once.
 
         Args:
             horizon: [N] long, each agent's requested horizon.
             call: the decoder call of all N agents.
-            select: ``select(call, index)`` cuts the call down to the agents ``index``.
+            select: ``select(call, index)`` cuts the call down to the agents ``index`` (an
+                agent-separable decoder runs on its agents only).
+            select_output: for a decoder that is not agent-separable, ``select_output(output, index)``
+                cuts the output of its run on all N agents down to ``index``.
 
         Returns:
             One :class:`RoutedGroup` per bank horizon that received agents, shortest first.
         """
         bank = self.route(horizon)
-        groups = []
-        for f in torch.unique(bank).tolist():
-            index = torch.nonzero(bank == f).squeeze(1)
-            groups.append(self.run(f, select(call, index) if index.numel() < bank.numel() else call, index))
-        return groups
+        return [self.run_agents(f, call, torch.nonzero(bank == f).squeeze(1), len(bank), select, select_output)
+                for f in torch.unique(bank).tolist()]

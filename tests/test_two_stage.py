@@ -1,0 +1,77 @@
+"""Contract v2 on a two-stage model shaped like HPNet (adapters/fsn_example/two_stage.py): tokens reduced to
+the latent, a decoder that attends across agents, probabilities, a post-processed output, its own warm start."""
+import pytest
+import torch
+
+from fsn_example.two_stage import TwoStageAdapter, TwoStageNet
+from fsn_plugin.hookspecs import hookimpl
+from fsn_plugin.retrofit import retrofit
+from fsn_plugin.testing import AdapterCheckError, check_adapter
+from fsn_plugin.types import AdapterSpec
+
+HORIZONS = (10, 20, 30)
+
+
+@pytest.fixture
+def model():
+    torch.manual_seed(0)
+    return TwoStageNet(dim=32).eval()
+
+
+def test_the_two_stage_adapter_passes_check_adapter(model, example_batch):
+    check_adapter("example_two_stage", model, example_batch)
+
+
+def test_a_cross_agent_decoder_declared_separable_is_caught(model, example_batch):
+    class Separable(TwoStageAdapter):
+        @hookimpl
+        def fsn_spec(self, model):
+            return AdapterSpec(latent_path="tokens", decoder_path="propose", feature_path="hidden",
+                               latent_dim=model.dim, future_steps=model.horizon, num_modes=model.num_modes,
+                               mode_scores="probs")
+
+    with pytest.raises(AdapterCheckError, match="fsn_select_agents: the decoder on a selection"):
+        check_adapter(Separable(), model, example_batch)
+
+
+def test_baselines_come_from_the_models_forward_and_fsn_rows_from_the_bank(model, example_batch):
+    fsn = retrofit(model, "example_two_stage", HORIZONS).eval()
+    fsn.fsn.warm_start_bank()
+    with torch.no_grad():
+        own = model(example_batch)
+        baseline = fsn.fsn.backbone.backbone_prediction(example_batch)
+        routed = torch.tensor(HORIZONS)[torch.arange(example_batch.num_nodes) % 3]
+        mixed = fsn(example_batch, horizon=routed)
+        fixed = {h: fsn(example_batch, horizon=h) for h in HORIZONS}
+    theta, origin = example_batch.theta, example_batch.origin
+    from fsn_example.plugin import to_scene_frame
+
+    torch.testing.assert_close(baseline.traj, to_scene_frame(own["refined"], theta, origin))
+    proposal = to_scene_frame(own["proposal"], theta, origin)
+    for h in HORIZONS:  # the warm-started sub-decoder for h reproduces the proposal's first h steps
+        torch.testing.assert_close(fixed[h].prediction.traj[:, :, :h], proposal[:, :, :h], atol=1e-4, rtol=1e-4)
+        rows = routed == h  # agents routed to h alone: the full call is run and their rows kept
+        torch.testing.assert_close(mixed.prediction.traj[rows, :, :h], fixed[h].prediction.traj[rows, :, :h])
+    torch.testing.assert_close(mixed.prediction.probs, own["probs"], atol=1e-5, rtol=1e-5)
+
+
+def test_without_its_warm_start_the_short_decoders_would_not_reproduce_the_proposal(model, example_batch, monkeypatch):
+    monkeypatch.setattr(TwoStageAdapter, "fsn_warm_start", hookimpl(lambda self, model, decoder, horizon: None))
+    fsn = retrofit(model, TwoStageAdapter(), HORIZONS).eval()
+    fsn.fsn.warm_start_bank()
+    with torch.no_grad():
+        short = fsn(example_batch, horizon=10).prediction.traj[:, :, :10]
+        full = fsn(example_batch, horizon=30).prediction.traj[:, :, :10]
+    assert not torch.allclose(short, full, atol=1e-3)
+
+
+def test_training_goes_through_the_models_own_loss_and_fsns(model, example_batch):
+    fsn = retrofit(model.train(), "example_two_stage", HORIZONS)
+    own = fsn.fsn.backbone.training_loss(example_batch, 30)
+    own["total"].backward()
+    assert model.refine[1].weight.grad is not None  # the refinement stage trains with the backbone's loss
+    labels = torch.tensor(HORIZONS)[torch.arange(example_batch.num_nodes) % 3]
+    by_label = fsn(example_batch, labels=labels, mode="loss", route="label", lambda_kl=0.5)
+    every = fsn(example_batch, labels=labels, mode="loss", route="all", lambda_kl=0.5)
+    assert torch.isfinite(by_label["total"]) and by_label["kl"] == 0  # each agent ran at its label only
+    assert every["kl"] > 0
