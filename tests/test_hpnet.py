@@ -246,11 +246,16 @@ def test_official_and_ours_give_the_same_outputs_and_loss(official_repo, variant
     ours = HPNet(variant, hidden_dim=32).eval()
     ours.load_state_dict(theirs.state_dict(), strict=True)
     with torch.no_grad():
-        a, b = ours(batch), theirs(batch.clone())
-        for x, y in zip(a, b):  # float32: equal up to rounding at the outputs' scale
-            assert (x - y).abs().max() <= 1e-5 * max(1.0, y.abs().max().item())
-        assert torch.allclose(ours.loss(batch)["total"], theirs.training_step(batch.clone(), 0), rtol=1e-5)
+        # float32: equal up to rounding, which the refinement stage amplifies (its edges' directions come from
+        # differences of nearby proposal points); float64 shows that both compute the same function
+        narrow = [(x - y).abs().max().item() for x, y in zip(ours(batch), theirs(batch.clone()))]
+        assert max(narrow) < 1e-3
+        assert torch.allclose(ours.loss(batch)["total"], theirs.training_step(batch.clone(), 0), rtol=1e-4)
         ours.double(), theirs.double()
         wide = _double(batch)
-        for x, y in zip(ours(wide), theirs(wide.clone())):  # float64: the same function
-            assert (x - y).abs().max() < 1e-5
+        outputs = ours(wide)
+        differences = [(x - y).abs().max().item() for x, y in zip(outputs, theirs(wide.clone()))]
+        assert max(differences) < 1e-5
+        assert torch.allclose(ours.loss(wide, outputs)["total"], theirs.training_step(wide.clone(), 0), rtol=1e-9)
+    print(f"HPNet-{variant} vs official, max |difference| of {len(differences)} outputs: float32 {max(narrow):.2e}, "
+          f"float64 {max(differences):.2e}")
