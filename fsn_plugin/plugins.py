@@ -20,6 +20,7 @@ import pluggy
 
 from fsn_plugin import hookspecs
 from fsn_plugin.hookspecs import PROJECT
+from fsn_plugin.score.scores import BUILTIN_SCORES
 
 RETROFIT_HOOKS = ("fsn_spec", "fsn_build_decoder", "fsn_select_agents", "fsn_prediction", "fsn_targets",
                   "fsn_loss")
@@ -49,9 +50,12 @@ class Registry:
     broken: list[tuple[str, str]] = field(default_factory=list)  # (entry point, error)
 
     def collect(self) -> None:
-        """(Re)run the registration hooks of every registered plugin."""
+        """(Re)run the registration hooks of every registered plugin, after the built-in scores."""
         self.adapters.clear()
         self.scores.clear()
+        builtin = self._registrar(self.scores, "fsn_plugin (built-in)", "fsn_register_scores")
+        for name, score in BUILTIN_SCORES.items():
+            builtin(name, score)
         for hook, table in (("fsn_register_adapters", self.adapters), ("fsn_register_scores", self.scores)):
             for impl in getattr(self.manager.hook, hook).get_hookimpls():
                 impl.function(register=self._registrar(table, impl.plugin_name, hook))
@@ -89,10 +93,7 @@ def _load_entry_points(registry: Registry) -> None:
 
 def build_registry(autoload: bool | None = None) -> Registry:
     """A fresh registry: the built-in scores, plus the entry points unless autoload is off."""
-    from fsn_plugin.score import scores
-
     registry = Registry(_new_manager())
-    registry.manager.register(scores, name="built-in scores (fsn_plugin.score.scores)")
     if autoload is None:
         autoload = os.environ.get("FSN_PLUGIN_AUTOLOAD", "1") != "0"
     if autoload:

@@ -87,6 +87,8 @@ def test_prefix_distances_equal_separate_dps(backend):
     for t in range(15):
         separate = frechet_distance(x[:, : t + 1], y[:, : t + 1], None, ym[:, : t + 1], backend=backend)
         assert torch.allclose(prefix[:, t], separate, rtol=0, atol=1e-12)
+    chosen = frechet_prefix_distances(x, y, None, ym, steps=[2, 9, 15], backend=backend)
+    assert torch.equal(chosen, prefix[:, [1, 8, 14]])
 
 
 def test_broadcasting_float32_and_backends_agree():
@@ -138,6 +140,10 @@ def test_bad_mask_and_backend():
         frechet_distance(x, x, backend="cuda")
     with pytest.raises(ValueError, match="equal step counts"):
         frechet_prefix_distances(x, torch.zeros(3, 6, 2))
+    with pytest.raises(ValueError, match="steps: expected increasing step counts in 1..5"):
+        frechet_prefix_distances(x, x, steps=[3, 2])
+    with pytest.raises(ValueError, match="steps: expected increasing step counts in 1..5"):
+        frechet_prefix_distances(x, x, steps=[6])
     for dims in (1, 3):  # the numba kernel is planar; auto takes torch for these
         with pytest.raises(ValueError, match=f"'numba' takes planar curves .* got d = {dims}"):
             frechet_distance(torch.zeros(3, 5, dims), torch.zeros(3, 5, dims), backend="numba")

@@ -98,4 +98,5 @@ def test_register_plugin_by_hand(monkeypatch):
 
     gt = torch.zeros(1, 30, 2)
     pred = torch.ones(1, 1, 30, 2)
-    assert torch.allclose(horizon_scores(pred, gt, [5, 10], score="endpoint_x"), torch.tensor([[1 / 5, 1 / 10]]))
+    endpoint_x = plugins.get_score("endpoint_x")
+    assert torch.allclose(horizon_scores(pred, gt, [5, 10], score=endpoint_x), torch.tensor([[1 / 5, 1 / 10]]))

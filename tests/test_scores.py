@@ -119,7 +119,7 @@ def test_bad_input():
         horizon_scores(pred, gt, HORIZONS, reduction="median")
     with pytest.raises(ValueError, match="probs"):
         horizon_scores(pred, gt, HORIZONS, reduction="top1")
-    with pytest.raises(Exception, match="score 'hausdorff' is not registered"):
+    with pytest.raises(ValueError, match="score: 'hausdorff' is not built in"):
         horizon_scores(pred, gt, HORIZONS, score="hausdorff")
     with pytest.raises(ValueError, match="x: NaN coordinates"):
         horizon_scores(pred * float("nan"), gt, HORIZONS)

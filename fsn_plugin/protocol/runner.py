@@ -35,7 +35,7 @@ from fsn_plugin.data.cache import SceneCache, make_reader, prepare
 from fsn_plugin.horizons import round_up
 from fsn_plugin.io import atomic_torch_save, atomic_write_json, load_checkpoint
 from fsn_plugin.nn import APMHead
-from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager
+from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager, get_score
 from fsn_plugin.progress import progress_bar
 from fsn_plugin.protocol.evaluate import Evaluated, evaluate, write_columns
 from fsn_plugin.protocol.frames import fit_frame
@@ -256,7 +256,7 @@ class Protocol:
                 columns = {}
                 for group in groups.values():
                     p = pred[group[0]]
-                    q = horizon_scores(p.traj, target.future, group, gt_mask=target.valid, score=score,
+                    q = horizon_scores(p.traj, target.future, group, gt_mask=target.valid, score=get_score(score),
                                        reduction=cfg["reduction"], probs=p.probs)
                     columns.update({f: q[:, j] for j, f in enumerate(group)})
                 q = torch.stack([columns[f] for f in horizons], 1)

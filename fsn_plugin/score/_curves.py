@@ -7,6 +7,7 @@ curves of different valid lengths share one padded tensor. Masked steps may hold
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -15,47 +16,62 @@ from torch import Tensor
 
 @dataclass
 class CurvePairs:
-    """A flat batch of B curve pairs over the distinct curves of each side, valid points moved to the front.
+    """A flat batch of B curve pairs over the distinct curves of each side.
 
     A curve shared by several pairs (the ground truth of an agent against its K modes) is stored once:
-    pair b is ``(x_curves[x_index[b]], y_curves[y_index[b]])``.
+    pair b is ``(x_curves[x_index[b]], y_curves[y_index[b]])``. The curves are kept as given (NaN
+    allowed at invalid steps); :attr:`x` / :attr:`y` give them per pair with the valid points first.
 
     Attributes:
-        x_curves: [Gx, n, d] the distinct first curves, valid points first, padding zero-filled.
-        y_curves: [Gy, m, d] the distinct second curves, likewise.
-        x_counts: [Gx, n] number of valid points of each x curve among its first t+1 steps (cumulative).
-        y_counts: [Gy, m] likewise for the y curves.
+        x_curves: [Gx, n, d] the distinct first curves. y_curves: [Gy, m, d] the distinct second ones.
+        x_valid: [Gx, n] and y_valid: [Gy, m] bool validity, or None where every step is valid.
         x_index, y_index: [B] the curve of each side in each pair.
         batch_shape: the broadcast leading shape, to reshape flat results back.
     """
 
     x_curves: Tensor
     y_curves: Tensor
-    x_counts: Tensor
-    y_counts: Tensor
+    x_valid: Tensor | None
+    y_valid: Tensor | None
     x_index: Tensor
     y_index: Tensor
     batch_shape: torch.Size
 
+    @functools.cached_property
+    def _packed(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        x, x_count = _pack(self.x_curves, self.x_valid)
+        y, y_count = _pack(self.y_curves, self.y_valid)
+        return x[self.x_index], y[self.y_index], x_count[self.x_index], y_count[self.y_index]
+
     @property
     def x(self) -> Tensor:
-        """[B, n, d] the first curve of every pair (a gathered copy)."""
-        return self.x_curves[self.x_index]
+        """[B, n, d] the first curve of every pair, valid points first, zero padding."""
+        return self._packed[0]
 
     @property
     def y(self) -> Tensor:
-        """[B, m, d] the second curve of every pair."""
-        return self.y_curves[self.y_index]
+        """[B, m, d] the second curve of every pair, likewise."""
+        return self._packed[1]
+
+    @property
+    def x_count(self) -> Tensor:
+        """[B, n] valid points of each pair's ``x`` among its first t+1 steps (cumulative)."""
+        return self._packed[2]
+
+    @property
+    def y_count(self) -> Tensor:
+        """[B, m] likewise for ``y``."""
+        return self._packed[3]
 
     @property
     def x_len(self) -> Tensor:
         """[B] valid points of each pair's ``x``."""
-        return self.x_counts[self.x_index, -1]
+        return self.x_count[:, -1]
 
     @property
     def y_len(self) -> Tensor:
         """[B] valid points of each pair's ``y``."""
-        return self.y_counts[self.y_index, -1]
+        return self.y_count[:, -1]
 
 
 def _check_curve(name: str, curve: Tensor) -> None:
@@ -80,25 +96,29 @@ def _check_mask(name: str, mask: Tensor | None, curve: Tensor) -> None:
 
 
 def _flatten(name: str, curve: Tensor, mask: Tensor | None, batch_shape: torch.Size,
-             dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
-    """[G, T, d] distinct curves with valid points first (stable) and zero padding, their [G, T] running
-    counts, and the [B] curve of each pair of the broadcast batch."""
+             dtype: torch.dtype) -> tuple[Tensor, Tensor | None, Tensor]:
+    """[G, T, d] distinct curves, their [G, T] validity (None: all valid) and the [B] curve of each pair."""
     steps, dims = curve.shape[-2:]
-    nan = torch.isnan(curve).any(-1)
-    if (nan if mask is None else nan & mask).any():
-        raise ValueError(f"{name}: NaN coordinates at valid steps")
+    if not bool(torch.isfinite(curve.sum())):  # a finite sum has no NaN: the common case costs one sum
+        nan = torch.isnan(curve).any(-1)
+        if (nan if mask is None else nan & mask).any():
+            raise ValueError(f"{name}: NaN coordinates at valid steps")
     lead = curve.shape[:-2]
     index = torch.arange(lead.numel(), device=curve.device).reshape(lead).expand(batch_shape).reshape(-1)
     curve = curve.to(dtype).reshape(-1, steps, dims)
-    if mask is None:
-        count = torch.arange(1, steps + 1, device=curve.device).expand(curve.shape[0], steps)
-        return curve, count, index
-    mask = mask.reshape(-1, steps)
-    count = mask.cumsum(-1)
-    slot = torch.where(mask, count - 1, steps)  # invalid steps go to a scratch slot, then dropped
+    return curve, None if mask is None else mask.reshape(-1, steps), index
+
+
+def _pack(curve: Tensor, valid: Tensor | None) -> tuple[Tensor, Tensor]:
+    """[G, T, d] curves with valid points first (stable), zero padding, and their [G, T] running counts."""
+    steps, dims = curve.shape[-2:]
+    if valid is None:
+        return curve, torch.arange(1, steps + 1, device=curve.device).expand(curve.shape[0], steps)
+    count = valid.cumsum(-1)
+    slot = torch.where(valid, count - 1, steps)  # invalid steps go to a scratch slot, then dropped
     packed = curve.new_zeros(curve.shape[0], steps + 1, dims)
-    packed.scatter_(1, slot.unsqueeze(-1).expand(-1, -1, dims), curve.masked_fill(~mask.unsqueeze(-1), 0.0))
-    return packed[:, :steps], count, index
+    packed.scatter_(1, slot.unsqueeze(-1).expand(-1, -1, dims), curve.masked_fill(~valid.unsqueeze(-1), 0.0))
+    return packed[:, :steps], count
 
 
 def prepare_pairs(x: Tensor, y: Tensor, x_mask: Tensor | None = None,
@@ -120,28 +140,33 @@ def prepare_pairs(x: Tensor, y: Tensor, x_mask: Tensor | None = None,
     if batch_shape.numel() == 0:
         raise ValueError(f"x and y: empty batch (leading shape {tuple(batch_shape)})")
     dtype = torch.promote_types(x.dtype, y.dtype)
-    x_curves, x_counts, x_index = _flatten("x", x, x_mask, batch_shape, dtype)
-    y_curves, y_counts, y_index = _flatten("y", y, y_mask, batch_shape, dtype)
-    return CurvePairs(x_curves, y_curves, x_counts, y_counts, x_index, y_index, batch_shape)
+    x_curves, x_valid, x_index = _flatten("x", x, x_mask, batch_shape, dtype)
+    y_curves, y_valid, y_index = _flatten("y", y, y_mask, batch_shape, dtype)
+    return CurvePairs(x_curves, y_curves, x_valid, y_valid, x_index, y_index, batch_shape)
 
 
-def end_cells(pairs: CurvePairs) -> tuple[Tensor, Tensor]:
-    """The last valid cell of each pair, per curve: rows [Gx, 1] and columns [Gy, 1] (-1: empty curve)."""
-    return pairs.x_counts[:, -1:] - 1, pairs.y_counts[:, -1:] - 1
+def end_steps(pairs: CurvePairs) -> tuple[Tensor, Tensor]:
+    """The whole curves as one query: step counts ([n], [m]) for :func:`pair_cells`."""
+    return (torch.tensor([pairs.x_curves.shape[1]], device=pairs.x_curves.device),
+            torch.tensor([pairs.y_curves.shape[1]], device=pairs.y_curves.device))
 
 
-def prefix_cells(pairs: CurvePairs) -> tuple[Tensor, Tensor]:
-    """The last valid cell of the prefix pair (x[:t+1], y[:t+1]) for every step t, per curve:
-    rows [Gx, T] and columns [Gy, T]."""
-    if pairs.x_counts.shape[1] != pairs.y_counts.shape[1]:
+def prefix_steps(pairs: CurvePairs, steps: list[int] | None = None) -> tuple[Tensor, Tensor]:
+    """Prefix pairs (x[:s], y[:s]) as queries, for each s of ``steps`` (default 1..T), increasing."""
+    if pairs.x_curves.shape[1] != pairs.y_curves.shape[1]:
         raise ValueError("x and y: prefix distances need curves of equal step counts, got "
-                         f"{pairs.x_counts.shape[1]} and {pairs.y_counts.shape[1]}")
-    return pairs.x_counts - 1, pairs.y_counts - 1
+                         f"{pairs.x_curves.shape[1]} and {pairs.y_curves.shape[1]}")
+    total = pairs.x_curves.shape[1]
+    s = torch.arange(1, total + 1) if steps is None else torch.as_tensor(steps)
+    if s.dim() != 1 or len(s) == 0 or (s[1:] <= s[:-1]).any() or s[0] < 1 or s[-1] > total:
+        raise ValueError(f"steps: expected increasing step counts in 1..{total}, got {s.tolist()}")
+    s = s.to(pairs.x_curves.device)
+    return s, s
 
 
-def pair_cells(pairs: CurvePairs, rows: Tensor, cols: Tensor) -> tuple[Tensor, Tensor]:
-    """Per-curve query cells (rows [Gx, Q], cols [Gy, Q]) -> the [Q, B] cells of every pair."""
-    return rows[pairs.x_index].t(), cols[pairs.y_index].t()
+def pair_cells(pairs: CurvePairs, x_steps: Tensor, y_steps: Tensor) -> tuple[Tensor, Tensor]:
+    """The [Q, B] DP cells of queries (x[:x_steps[q]], y[:y_steps[q]]) for every pair (-1: empty)."""
+    return (pairs.x_count[:, x_steps - 1] - 1).t(), (pairs.y_count[:, y_steps - 1] - 1).t()
 
 
 def pairwise_sq_dist(x: Tensor, y: Tensor) -> Tensor:

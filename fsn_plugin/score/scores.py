@@ -5,16 +5,16 @@ A score function gives, for predictions and ground truth cut at each horizon f, 
     score(pred [..., T, 2], gt [..., T, 2], gt_mask [..., T] | None, horizons) -> [..., H]
 
 where entry h compares ``pred[..., :f]`` with ``gt[..., :f]`` for ``f = horizons[h]``. The built-in
-scores below are registered through the plugin hook ``fsn_register_scores`` like any other.
+scores are :data:`BUILTIN_SCORES`; plugins add theirs through the hook ``fsn_register_scores``, and
+:func:`fsn_plugin.plugins.get_score` finds either by name. This module needs no plugin manager.
 """
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import torch
 from torch import Tensor
 
-from fsn_plugin.hookspecs import hookimpl
 from fsn_plugin.score.frechet import frechet_prefix_distances
 from fsn_plugin.score.soft import fdk_distance, soft_frechet_distance
 
@@ -30,10 +30,10 @@ def _end_valid(gt_mask: Tensor | None, like: Tensor, horizons: Sequence[int]) ->
 
 def frechet_score(pred: Tensor, gt: Tensor, gt_mask: Tensor | None, horizons: Sequence[int]) -> Tensor:
     """Exact discrete Fréchet distance of each prefix pair, one DP for all horizons."""
-    steps = max(horizons)
-    mask = None if gt_mask is None else gt_mask[..., :steps]
-    prefix = frechet_prefix_distances(pred[..., :steps, :], gt[..., :steps, :], None, mask)
-    return prefix[..., [f - 1 for f in horizons]]
+    steps = sorted(set(horizons))
+    mask = None if gt_mask is None else gt_mask[..., : steps[-1]]
+    prefix = frechet_prefix_distances(pred[..., : steps[-1], :], gt[..., : steps[-1], :], None, mask, steps=steps)
+    return prefix[..., [steps.index(f) for f in horizons]]
 
 
 def fde_score(pred: Tensor, gt: Tensor, gt_mask: Tensor | None, horizons: Sequence[int]) -> Tensor:
@@ -63,17 +63,13 @@ def _per_horizon(distance):
     return score
 
 
-@hookimpl
-def fsn_register_scores(register) -> None:
-    register("frechet", frechet_score)
-    register("fdk", _per_horizon(fdk_distance))
-    register("soft_frechet", _per_horizon(soft_frechet_distance))
-    register("ade", ade_score)
-    register("fde", fde_score)
+BUILTIN_SCORES: dict[str, Callable] = {"frechet": frechet_score, "fdk": _per_horizon(fdk_distance),
+                                       "soft_frechet": _per_horizon(soft_frechet_distance), "ade": ade_score,
+                                       "fde": fde_score}
 
 
 def horizon_scores(pred: Tensor | Mapping[int, Tensor], gt: Tensor, horizons: Sequence[int], *,
-                   gt_mask: Tensor | None = None, score: str = "frechet", reduction: str = "min",
+                   gt_mask: Tensor | None = None, score: str | Callable = "frechet", reduction: str = "min",
                    probs: Tensor | None = None) -> Tensor:
     """The FSN score ``q[n, h] = d(pred_f, gt_f) / f`` of every agent at every horizon (Eq. 6).
 
@@ -83,16 +79,18 @@ def horizon_scores(pred: Tensor | Mapping[int, Tensor], gt: Tensor, horizons: Se
         gt: [N, T, 2] ground-truth future (same frame and units as ``pred``).
         horizons: the horizon set, e.g. 5..30.
         gt_mask: [N, T] validity of ``gt``; a horizon whose last step is invalid scores ``inf``.
-        score: a registered score name (``frechet``, ``fdk``, ``soft_frechet``, ``ade``, ``fde``, ...).
+        score: a built-in score's name (``frechet``, ``fdk``, ``soft_frechet``, ``ade``, ``fde``) or a
+            score function (a plugin's: ``fsn_plugin.plugins.get_score(name)``).
         reduction: how modes are scored: ``min`` (best mode), ``top1`` (most probable, needs
             ``probs`` [N, K]) or ``all`` (mean over modes).
 
     Returns:
         [N, H] scores in metres per step; ``inf`` where an agent cannot be scored at a horizon.
     """
-    from fsn_plugin.plugins import get_score
-
-    score_fn = get_score(score)
+    if isinstance(score, str) and score not in BUILTIN_SCORES:
+        raise ValueError(f"score: {score!r} is not built in ({', '.join(BUILTIN_SCORES)}); pass a plugin's "
+                         "score as a function, fsn_plugin.plugins.get_score(name)")
+    score_fn = BUILTIN_SCORES[score] if isinstance(score, str) else score
     if reduction not in REDUCTIONS:
         raise ValueError(f"reduction: expected one of {REDUCTIONS}, got {reduction!r}")
     if gt.dim() != 3 or gt.shape[0] == 0:

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fsn_plugin.score._curves import (CurvePairs, end_cells, pair_cells, pairwise_sq_dist, prepare_pairs,
+from fsn_plugin.score._curves import (CurvePairs, end_steps, pair_cells, pairwise_sq_dist, prepare_pairs,
                                       read_cells, skew, unskew, wavefront)
 
 _FAR = 1e30  # finite stand-in for +inf: Huber smoothing of a gap this large is exact, so it carries no gradient
@@ -135,7 +135,7 @@ def soft_frechet_distance(x: Tensor, y: Tensor, x_mask: Tensor | None = None, y_
     if delta <= 0:
         raise ValueError(f"delta: must be positive, got {delta}")
     pairs = prepare_pairs(x, y, x_mask, y_mask)
-    rows, cols = pair_cells(pairs, *end_cells(pairs))
+    rows, cols = pair_cells(pairs, *end_steps(pairs))
     value = _SoftFrechetDP.apply(_point_distances(pairs, eps), rows, cols, float(delta))
     return value[0].reshape(pairs.batch_shape)
 

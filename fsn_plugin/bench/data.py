@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fsn_plugin.bench import AV1_TRAIN_SEQUENCES, shared_data_root
+from fsn_plugin.bench._common import AV1_TRAIN_SEQUENCES, shared_data_root
 
 _PEAK = """
 import json, resource, sys, time

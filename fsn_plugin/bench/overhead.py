@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from fsn_plugin.bench import shared_data_root
+from fsn_plugin.bench._common import shared_data_root
 from fsn_plugin.plugins import AdapterManager
 from fsn_plugin.backbone import BackboneView
 from fsn_plugin.retrofit import FlexiSteps
@@ -76,7 +76,7 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
                                                generator=generator)].to(device) for b in batches]
 
     def plain_step(batch, _):
-        output, index = plain.backbone_output(batch)
+        output, index = plain.decoder_output(batch)
         terms = plain.loss(batch, output, index, options["future_steps"])
         return terms["reg"] + terms["cls"], plain_opt
 

@@ -1,0 +1,26 @@
+"""Benchmarks that measure side by side in one run and print ratios (``fsn bench frechet|data|overhead``).
+
+``frechet``: the exact Fréchet kernel against reference libraries and the machine's own ceiling, and
+the time to label Argoverse 1 (:mod:`.frechet`); ``data``: preprocessing and cached loading
+(:mod:`.data`); ``overhead``: FSN's training-step, memory and inference cost over a backbone
+(:mod:`.overhead`).
+"""
+from __future__ import annotations
+
+
+def run(what: str, args) -> None:
+    """Run the benchmark ``what`` with the CLI's arguments and print its table."""
+    if what == "frechet":
+        from fsn_plugin.bench.frechet import bench_frechet
+
+        print(bench_frechet(quick=args.quick))
+    elif what == "data":
+        from fsn_plugin.bench.data import bench_data
+
+        print(bench_data(quick=args.quick))
+    elif what == "overhead":
+        from fsn_plugin.bench.overhead import bench_overhead
+
+        print(bench_overhead(args.adapter, quick=args.quick, device=args.device))
+    else:  # argparse restricts the choices
+        raise ValueError(what)
