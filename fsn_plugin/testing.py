@@ -102,7 +102,9 @@ def _check_inference(view: BackboneView, batch: Any) -> None:
              f"eval_mask and scene must be [N={n}], got {_shape(target.eval_mask)} and {_shape(target.scene)}")
     pred = view.prediction(batch, output, index)
     _check_prediction(pred, "fsn_prediction", n, spec.future_steps, spec)
-    if post_processed:
+    _require(pred.scores == spec.mode_scores, "fsn_prediction", f"Prediction(scores={pred.scores!r}) but the spec "
+             f"declares mode_scores={spec.mode_scores!r}")
+    if post_processed:  # its scores may be of another kind (HPNet: probabilities after refinement only)
         _check_prediction(view.backbone_prediction(batch), "fsn_backbone_prediction", n, spec.future_steps, spec)
     some = torch.arange(0, n, 2, device=latent.device)
     if spec.agent_separable:
@@ -124,9 +126,9 @@ def _check_prediction(pred: Any, hook: str, n: int, steps: int, spec) -> None:
              f"traj must be [N={n}, K={spec.num_modes}, F={steps}, 2], got {_shape(pred.traj)}")
     _require(tuple(pred.logits.shape) == (n, spec.num_modes), hook,
              f"logits must be [N={n}, K={spec.num_modes}], got {_shape(pred.logits)}")
-    _require(pred.scores == spec.mode_scores, hook, f"Prediction(scores={pred.scores!r}) but the spec declares "
-             f"mode_scores={spec.mode_scores!r}")
-    if spec.mode_scores == "probs":
+    _require(pred.scores in ("logits", "probs", "none"), hook, f"Prediction(scores={pred.scores!r}): expected "
+             "'logits', 'probs' or 'none'")
+    if pred.scores == "probs":
         _require(bool(torch.allclose(pred.logits.sum(-1), torch.ones(n, device=pred.logits.device), atol=1e-4)),
                  hook, "mode_scores='probs' but the scores of an agent do not sum to 1")
 

@@ -28,7 +28,7 @@ class AdapterSpec:
             reads that call).
         agent_separable: whether the decoder, run on some agents, gives those agents' rows of its run
             on all (False: the bank runs the full call and keeps rows with ``fsn_select_output``).
-        mode_scores: what ``Prediction.logits`` holds: ``logits`` (softmax gives the probabilities),
+        mode_scores: what ``Prediction.logits`` of ``fsn_prediction`` holds: ``logits`` (softmax gives the probabilities),
             ``probs`` (already probabilities) or ``none`` (no mode scores: uniform).
     """
 

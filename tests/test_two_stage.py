@@ -75,3 +75,15 @@ def test_training_goes_through_the_models_own_loss_and_fsns(model, example_batch
     every = fsn(example_batch, labels=labels, mode="loss", route="all", lambda_kl=0.5)
     assert torch.isfinite(by_label["total"]) and by_label["kl"] == 0  # each agent ran at its label only
     assert every["kl"] > 0
+
+
+def test_mode_scores_must_match_what_the_prediction_holds(model, example_batch):
+    class Undeclared(TwoStageAdapter):
+        @hookimpl
+        def fsn_spec(self, model):
+            return AdapterSpec(latent_path="tokens", decoder_path="propose", feature_path="hidden",
+                               latent_dim=model.dim, future_steps=model.horizon, num_modes=model.num_modes,
+                               agent_separable=False)
+
+    with pytest.raises(AdapterCheckError, match="fsn_prediction: Prediction\\(scores='probs'\\) but the spec declares"):
+        check_adapter(Undeclared(), model, example_batch)
