@@ -1,7 +1,10 @@
-"""What the benchmarks share: where the real data samples are, Argoverse 1's size, one way to time."""
+"""What the benchmarks share: where the real data samples are, Argoverse 1's size, one way to time,
+one way to measure a process tree's memory."""
 from __future__ import annotations
 
 import os
+import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -25,3 +28,51 @@ def best_of(fn, repeats: int = 3) -> float:
         fn()
         times.append(time.perf_counter() - began)
     return min(times)
+
+
+def _descendants(pid: int) -> list[int]:
+    """``pid`` and every process below it (Linux ``/proc``)."""
+    found, stack = [], [pid]
+    while stack:
+        current = stack.pop()
+        found.append(current)
+        for children in Path(f"/proc/{current}/task").glob("*/children"):
+            try:
+                stack += [int(child) for child in children.read_text().split()]
+            except OSError:  # the task ended while we looked
+                pass
+    return found
+
+
+def _memory_kb(pid: int) -> tuple[int, int]:
+    """(RSS, PSS) of one process in kB from ``/proc/<pid>/smaps_rollup``; (0, 0) once it has ended."""
+    try:
+        lines = Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()
+    except OSError:
+        return 0, 0
+    fields = {line.split(":")[0]: int(line.split()[1]) for line in lines[1:] if line.split()[-1] == "kB"}
+    return fields.get("Rss", 0), fields.get("Pss", 0)
+
+
+def run_with_tree_memory(command: list[str], interval_s: float = 0.02) -> tuple[str, float, float]:
+    """Run ``command``; return its stdout and the peak memory (MB) of its whole process tree (workers
+    included), sampled every ``interval_s``: the summed PSS (shared pages counted once) and summed RSS.
+
+    Raises:
+        RuntimeError: the command failed (its stderr in the message), or ``/proc`` is missing (not Linux).
+    """
+    if not Path("/proc/self/smaps_rollup").exists():
+        raise RuntimeError("process-tree memory needs Linux /proc/<pid>/smaps_rollup")
+    peak_pss = peak_rss = 0
+    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as process:
+        captured: dict[str, str] = {}
+        reader = threading.Thread(target=lambda: captured.update(zip(("out", "err"), process.communicate())))
+        reader.start()
+        while reader.is_alive():
+            sizes = [_memory_kb(pid) for pid in _descendants(process.pid)]
+            peak_rss = max(peak_rss, sum(rss for rss, _ in sizes))
+            peak_pss = max(peak_pss, sum(pss for _, pss in sizes))
+            reader.join(interval_s)
+    if process.returncode:
+        raise RuntimeError(f"{' '.join(command[:3])} ... failed ({process.returncode}): {captured['err'].strip()[-2000:]}")
+    return captured["out"], peak_pss / 1024, peak_rss / 1024

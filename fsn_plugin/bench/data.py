@@ -1,13 +1,14 @@
 """``fsn bench data``: Argoverse 1 preprocessing and cached loading on the shared sample, side by side.
 
 Preprocessing is the reader (CSV, city-map lane query) plus writing the cache; loading is reading every
-scene back from the cache (after one ``np.load`` has paid the process's one-time cost of numpy's loader). Peak memory of preprocessing is measured in fresh processes for 100 and
-1,000 sequences: it must stay flat (packs are written as they fill, nothing accumulates).
+scene back from the cache (after one ``np.load`` has paid the process's one-time cost of numpy's
+loader). Peak memory is that of the whole process tree of a fresh preprocessing process, its workers
+included (summed PSS, sampled every 20 ms; the summed RSS beside it counts shared pages once per
+process); for 100 and 1,000 sequences it must stay flat (packs are written as they fill).
 """
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -15,26 +16,24 @@ from pathlib import Path
 
 import numpy as np
 
-from fsn_plugin.bench._common import AV1_TRAIN_SEQUENCES, shared_data_root
+from fsn_plugin.bench._common import AV1_TRAIN_SEQUENCES, run_with_tree_memory, shared_data_root
 
-_PEAK = """
-import json, resource, sys, time
-from pathlib import Path
+_PREPARE = """
+import json, sys, time
 from fsn_plugin.data.cache import make_reader, prepare
 reader = make_reader("argoverse1", map_dir=sys.argv[1])
 files = reader.files(sys.argv[2])[: int(sys.argv[3])]
 began = time.perf_counter()
 prepare(reader, files, sys.argv[4], workers=int(sys.argv[5]), progress=False, log=lambda m: None)
-seconds = time.perf_counter() - began
-print(json.dumps({"seconds": seconds, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                  "children_peak_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}))
+print(json.dumps({"seconds": time.perf_counter() - began}))
 """
 
 
 def _prepare_in_process(maps: Path, folder: Path, count: int, out: Path, workers: int) -> dict:
-    done = subprocess.run([sys.executable, "-c", _PEAK, str(maps), str(folder), str(count), str(out), str(workers)],
-                          capture_output=True, text=True, check=True)
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    """Preprocess ``count`` sequences in a fresh process: seconds and the peak memory of its process tree."""
+    stdout, pss, rss = run_with_tree_memory([sys.executable, "-c", _PREPARE, str(maps), str(folder), str(count),
+                                             str(out), str(workers)])
+    return json.loads(stdout.strip().splitlines()[-1]) | {"peak_pss_mb": pss, "peak_rss_mb": rss}
 
 
 def bench_data(quick: bool = False) -> str:
@@ -45,16 +44,16 @@ def bench_data(quick: bool = False) -> str:
     if not folder.is_dir():
         return f"no Argoverse 1 sample at {root} (set FSN_SHARED_DATA)"
     total = 200 if quick else 1000
-    lines = ["| step | sequences | seconds | sequences/s | per core | peak RSS (MB) |", "|---|---|---|---|---|---|"]
+    lines = ["| step | sequences | seconds | sequences/s | per core | peak memory of the process tree, PSS (RSS sum) (MB) |",
+             "|---|---|---|---|---|---|"]
     with tempfile.TemporaryDirectory() as tmp:
         results = {}
         for workers in (1, 2):
             run = _prepare_in_process(maps, folder, total, Path(tmp) / f"w{workers}", workers)
             results[workers] = run
             rate = total / run["seconds"]
-            peak = max(run["peak_mb"], run["children_peak_mb"])
             lines.append(f"| preprocess, {workers} worker(s) | {total} | {run['seconds']:.2f} | {rate:.0f} | "
-                         f"{rate / workers:.0f} | {peak:.0f} |")
+                         f"{rate / workers:.0f} | {run['peak_pss_mb']:.0f} ({run['peak_rss_mb']:.0f}) |")
         cache = SceneCache(Path(tmp) / "w1")
         np.load(next((Path(tmp) / "w1").glob("*/*.meta.npy")))  # a one-time cost of the process, not per scene
         loads = []
@@ -69,7 +68,7 @@ def bench_data(quick: bool = False) -> str:
         peaks = {}
         for count in (100, total):
             run = _prepare_in_process(maps, folder, count, Path(tmp) / f"peak{count}", 1)
-            peaks[count] = run["peak_mb"]
+            peaks[count] = run["peak_pss_mb"]
     per_core = total / results[1]["seconds"]
     two = total / results[2]["seconds"]
     lines += ["",
@@ -77,5 +76,6 @@ def bench_data(quick: bool = False) -> str:
               f"second pass {(len(cache) / loads[1]) / per_core:.0f}x (goal >= 50x)",
               f"Argoverse 1 train ({AV1_TRAIN_SEQUENCES:,} sequences) extrapolated with 2 workers: "
               f"{AV1_TRAIN_SEQUENCES / two / 60:.1f} min (goal < 30 min)",
-              "peak RSS of preprocessing with 1 worker: " + ", ".join(f"{n} sequences {mb:.0f} MB" for n, mb in peaks.items())]
+              "peak memory (PSS of the process tree) of preprocessing with 1 worker: "
+              + ", ".join(f"{n} sequences {mb:.0f} MB" for n, mb in peaks.items())]
     return "\n".join(lines)
