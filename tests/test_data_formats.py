@@ -119,13 +119,9 @@ def test_argoverse1_unreadable_map_and_test_split(av1_file, tmp_path):
     with pytest.raises(DataError, match="too few steps: 20 distinct timestamps, expected 50"):
         reader.read_scene(path)
     xml = next((tmp_path / "maps").glob("*.xml"))
-    xml.write_text("<ArgoverseVectorMap><node id=")
-    from fsn_plugin.data.maps import city_index
-
-    city_index.cache_clear()
+    xml.write_text("<ArgoverseVectorMap><node id=")  # the map changes on disk: it is read again
     with pytest.raises(DataError, match="unreadable map"):
         Argoverse1Reader(tmp_path / "maps", with_future=False).read_scene(path)
-    city_index.cache_clear()
 
 
 def write_osm_xy(path: Path) -> None:
@@ -418,8 +414,9 @@ def test_packs_are_rebuilt_when_what_determines_them_changes(synthetic_data, tmp
         return summary.cached, sorted(p.name for p in packs_in(cache))
 
     wide = make_reader("argoverse1", map_dir=maps, radius_m=50.0)
+    (cache / "00000-0123456789").mkdir(parents=True)  # a pack of an older version (names hashed paths only)
     cached, first = run(wide)
-    assert cached == 0 and len(first) == 3
+    assert cached == 0 and len(first) == 3 and "00000-0123456789" not in first
     assert run(wide) == (3, first)
     lanes_wide = len(SceneCache(cache)[0].lanes)
     cached, narrow = run(make_reader("argoverse1", map_dir=maps, radius_m=10.0))  # another radius

@@ -40,6 +40,15 @@ def files_in(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_file()) if folder.is_dir() else []
 
 
+def file_stamp(path: Path) -> tuple[int, int] | None:
+    """(size, mtime in ns) of a file, None if it is missing: keys the in-process caches of maps."""
+    try:
+        info = path.stat()
+    except OSError:
+        return None
+    return info.st_size, info.st_mtime_ns
+
+
 def read_csv_rows(path: Path, lenient: bool = False) -> CsvRows:
     """Read a CSV file (UTF-8 with or without a byte-order mark, quoted fields allowed).
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fsn_plugin.data._files import files_in, read_csv_rows, require_dir, tracks_on_grid
+from fsn_plugin.data._files import file_stamp, files_in, read_csv_rows, require_dir, tracks_on_grid
 from fsn_plugin.data.maps import LaneIndex
 from fsn_plugin.data.scene import DataError, LaneMap, ReadResult, Scene
 
@@ -67,9 +67,14 @@ def _resample(line: np.ndarray, count: int) -> np.ndarray:
     return np.stack([np.interp(where, arc, line[:, 0]), np.interp(where, arc, line[:, 1])], 1)
 
 
-@functools.lru_cache(maxsize=32)
 def load_lanelet_map(path: str) -> LaneMap:
-    """Lanelet centerlines and successors of a Lanelet2 OSM map (``.osm`` or ``.osm_xy``)."""
+    """Lanelet centerlines and successors of a Lanelet2 OSM map (``.osm`` or ``.osm_xy``), cached while
+    the file's size and mtime stay the same."""
+    return _load_lanelet_map(str(path), file_stamp(Path(path)))
+
+
+@functools.lru_cache(maxsize=32)
+def _load_lanelet_map(path: str, stamp: tuple[int, int] | None) -> LaneMap:
     try:
         root = ET.parse(path).getroot()
     except (OSError, ET.ParseError) as error:

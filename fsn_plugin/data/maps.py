@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fsn_plugin.data._files import file_stamp
 from fsn_plugin.data.scene import TURN_CODES, DataError, LaneMap
 
 
@@ -159,9 +160,13 @@ def find_city_map(map_dir: str | Path, city: str, source: str | Path) -> Path:
                                             f"{', '.join(known) or 'none'})")
 
 
-@functools.lru_cache(maxsize=16)
 def city_index(map_file: str) -> LaneIndex:
-    """The (cached) lane index of one city map file."""
+    """The lane index of one city map file, cached while the file's size and mtime stay the same."""
+    return _city_index(map_file, file_stamp(Path(map_file)))
+
+
+@functools.lru_cache(maxsize=16)
+def _city_index(map_file: str, stamp: tuple[int, int] | None) -> LaneIndex:
     path = Path(map_file)
     lanes = load_vector_map_xml(path) if path.suffix == ".xml" else load_centerlines_npz(path)
     return LaneIndex(lanes)
