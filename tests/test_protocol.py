@@ -48,6 +48,13 @@ def finished(synthetic_data, tmp_path_factory):
     return out / "tiny", done.stdout
 
 
+def test_a_quiet_run_into_a_log_prints_one_line_per_stage_and_no_bars(finished):
+    _, stdout = finished  # --quiet, stdout a pipe
+    lines = stdout.splitlines()
+    assert {"== data", "== ir", "== it10", "== labels", "== eval"} <= set(lines) and "\r" not in stdout
+    assert not any(line.startswith("[ir] epoch") for line in lines)  # epoch lines are not stage lines
+
+
 def test_a_run_writes_tables_metrics_plots_and_manifest(finished):
     run, stdout = finished
     assert "| IT |" in stdout and "| IR |" in stdout and "| FSN |" in stdout
@@ -155,6 +162,9 @@ def test_bad_input_is_one_line_and_exit_code_2(finished, synthetic_data, tmp_pat
         (["run", config, "-o", "adapter=nonexistent"], "adapter 'nonexistent' is not installed"),
         (["run", config, "-o", "model.depth=3"], "unknown key 'model.depth' for adapter 'example'"),
         (["run", tmp_path / "missing.yaml"], "cannot read"),
+        (["run", config, "-o", "ablation.scores=[frechet,nope]"], "'ablation.scores' names the unknown score 'nope'"),
+        (["run", config, "-o", "horizons.future=31"], "'horizons.future' is 31, but argoverse1 scenes hold 30"),
+        (["run", config, "-o", "device=cuda:99"], "'device' is 'cuda:99', but this machine has"),
     ]
     for args, message in cases:
         assert main([str(a) for a in args]) == 2
