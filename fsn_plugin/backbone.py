@@ -6,6 +6,7 @@ The protocol runs the IT and IR baselines through a :class:`BackboneView`, and
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -23,6 +24,13 @@ def submodule(model: nn.Module, path: str, field: str) -> nn.Module:
         return model.get_submodule(path)
     except AttributeError:
         raise PluginError(f"fsn_spec.{field}: {type(model).__name__} has no submodule {path!r}") from None
+
+
+def term_counts(terms: dict, agents: int, device) -> tuple[Tensor, Tensor]:
+    """The item counts of an adapter loss's ``reg`` and ``cls`` means (``counts`` if it gives them, else
+    the agents: exact for means over agents)."""
+    counts = terms.get("counts") or {"reg": agents, "cls": agents}
+    return tuple(torch.as_tensor(counts[k], device=device, dtype=torch.float64) for k in ("reg", "cls"))
 
 
 class BackboneView:
@@ -96,21 +104,31 @@ class BackboneView:
         latent, call = self.encode(batch)
         return self.decoder(*call.args, **call.kwargs), torch.arange(latent.shape[0], device=latent.device)
 
-    def training_loss(self, batch: Any, horizon: int, forward: nn.Module | None = None) -> dict[str, Tensor]:
+    def training_loss(self, batch: Any, horizon: int, forward: nn.Module | None = None,
+                      reduce: Callable[[Tensor], Tensor] | None = None) -> dict[str, Tensor]:
         """The backbone's own loss ``{"reg", "cls", "total"}`` on ``batch``, through its forward
         (``fsn_backbone_loss`` on the model's output where the adapter has it, else ``fsn_loss`` on it).
 
         Args:
             forward: what to call instead of the backbone (its DDP wrapper, say: gradients are then
                 all-reduced); it must run this backbone.
+            reduce: under data parallelism, a sum over ranks: each mean is then taken over the global
+                item count (the loss's ``counts``), scaled by the world size (see
+                :mod:`fsn_plugin.objective`).
         """
         with self.observe() as recording:
             output = (forward or self.model)(batch if isinstance(batch, Tensor) else copy.copy(batch))
         terms = self.manager.hook.fsn_backbone_loss(model=self.model, batch=batch, output=output, horizon=horizon)
+        latent, _ = self.captured(recording, batch)
         if terms is None:
-            latent, _ = self.captured(recording, batch)
             terms = self.loss(batch, output, torch.arange(latent.shape[0], device=latent.device), horizon)
-        return {**terms, "total": terms["reg"] + terms["cls"]}
+        reg, cls = terms["reg"], terms["cls"]
+        if reduce is not None:
+            counts = torch.stack(term_counts(terms, latent.shape[0], latent.device))
+            summed = reduce(torch.cat([counts, counts.new_ones(1)]))
+            scale = (counts * summed[-1] / summed[:-1].clamp(min=1)).to(reg.dtype)
+            reg, cls = reg * scale[0], cls * scale[1]
+        return {"reg": reg, "cls": cls, "total": reg + cls}
 
     def backbone_prediction(self, batch: Any) -> Prediction:
         """The backbone's own prediction of every agent (the IT / IR baselines): from its forward's output

@@ -1,13 +1,21 @@
 """FSN's training objective (Eq. 18): the Dynamic Decoder's loss over the routed sub-decoders, the KL
-distillation from each agent's best-scored horizon, and optionally the APM's own loss."""
+distillation from each agent's best-scored horizon, and optionally the APM's own loss.
+
+Every term is a mean over some items (valid steps, agents, agent-decoder pairs). Under data parallelism a
+rank's mean is not its share of the mean over the whole batch; given ``reduce`` (a sum over ranks, e.g. an
+``all_reduce``), each mean is taken over the global count instead, scaled by the world size, so the
+gradients DDP averages are those of one process on the joined batch (``tests/test_ddp.py``).
+"""
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
+from fsn_plugin.backbone import term_counts
+from fsn_plugin.horizons import horizon_index
 from fsn_plugin.nn import RoutedGroup, kl_distillation
 from fsn_plugin.types import DecoderCall
 
@@ -15,11 +23,12 @@ if TYPE_CHECKING:
     from fsn_plugin.retrofit import FlexiSteps
 
 ROUTES = ("all", "label", "apm")
+Reduce = Callable[[Tensor], Tensor]
 
 
 def fsn_losses(fsn: FlexiSteps, batch, labels: Tensor | None, latent: Tensor, call: DecoderCall, *,
                route: str = "all", lambda_kl: float = 0.5, temperature: float = 1.0,
-               apm_weight: float = 0.0) -> dict[str, Tensor]:
+               apm_weight: float = 0.0, reduce: Reduce | None = None) -> dict[str, Tensor]:
     """The FSN training terms on a batch whose latent [N, D] and decoder call are already captured.
 
     Args:
@@ -29,6 +38,8 @@ def fsn_losses(fsn: FlexiSteps, batch, labels: Tensor | None, latent: Tensor, ca
             choice, as at inference).
         lambda_kl: weight of the KL term. temperature: its softmax temperature.
         apm_weight: weight of ``L_APM`` (0 keeps a pre-trained APM out of the objective).
+        reduce: under data parallelism, a sum over ranks (every rank must route to the same bank, and
+            calls it once); the terms are then this rank's shares, scaled by the world size.
 
     Returns:
         ``{"reg", "cls", "dd", "kl", "apm", "total"}`` with ``dd = reg + cls`` (agent-weighted over the
@@ -48,15 +59,27 @@ def fsn_losses(fsn: FlexiSteps, batch, labels: Tensor | None, latent: Tensor, ca
     else:
         wanted = fsn.apm.predict(latent) if route == "apm" else labels
         groups = bank(torch.where(wanted > 0, wanted, bank.horizons[-1]), call, *view.routing())
-    reg = cls = latent.new_zeros(())
-    routed = sum(len(g.index) for g in groups)
+    # per bank horizon: the agents routed there and the item counts of its reg and cls means
+    slot = {f: i for i, f in enumerate(bank.horizons)}
+    means = latent.new_zeros(len(slot), 2)
+    counts = torch.zeros(len(slot), 3, dtype=torch.float64, device=latent.device)
     for group in groups:
         terms = view.loss(batch, group.output, group.index, group.horizon)
-        share = len(group.index) / routed
-        reg, cls = reg + share * terms["reg"], cls + share * terms["cls"]
-    kl = kl_term(fsn, call, groups, labels, temperature) if labels is not None and lambda_kl else latent.new_zeros(())
-    apm = fsn.apm.loss(fsn.apm(latent), labels)["total"] if apm_weight and labels is not None \
+        means[slot[group.horizon]] = torch.stack([terms["reg"], terms["cls"]])
+        counts[slot[group.horizon], 0] = len(group.index)
+        counts[slot[group.horizon], 1:] = torch.stack(term_counts(terms, len(group.index), latent.device))
+    kl_sum, kl_pairs = kl_term(fsn, call, groups, labels, temperature) if labels is not None and lambda_kl \
+        else (latent.new_zeros(()), 0)
+    apm_mean = fsn.apm.loss(fsn.apm(latent), labels)["total"] if apm_weight and labels is not None \
         else latent.new_zeros(())
+    apm_items = int((horizon_index(labels, fsn.apm.horizons) >= 0).sum()) if labels is not None else 0
+    local = torch.cat([counts.flatten(), counts.new_tensor([kl_pairs, apm_items, 1.0])])
+    summed = local if reduce is None else reduce(local)  # [..., KL pairs, APM items, world size]
+    world, runs = summed[-1], summed[:-3].view(-1, 3)
+    share = (runs[:, 0] / runs[:, 0].sum().clamp(min=1)).to(means.dtype)  # of all agent-sub-decoder runs
+    reg, cls = (share[:, None] * means * (counts[:, 1:] * world / runs[:, 1:].clamp(min=1)).to(means.dtype)).sum(0)
+    kl = kl_sum * (world / summed[-3].clamp(min=1)).to(kl_sum.dtype)
+    apm = apm_mean * (apm_items * world / summed[-2].clamp(min=1)).to(apm_mean.dtype)
     total = reg + cls + lambda_kl * kl + apm_weight * apm
     return {"reg": reg, "cls": cls, "dd": reg + cls, "kl": kl, "apm": apm, "total": total}
 
@@ -67,9 +90,10 @@ def _features(group: RoutedGroup, rows: Tensor) -> Tensor:
 
 
 def kl_term(fsn: FlexiSteps, call: DecoderCall, groups: Sequence[RoutedGroup], labels: Tensor,
-            temperature: float) -> Tensor:
-    """Mean KL, over agent-group pairs, from the features of each agent's label horizon (the teacher,
-    detached) to those of every other sub-decoder it ran through (the student). 0 if none."""
+            temperature: float) -> tuple[Tensor, int]:
+    """Summed KL over agent-group pairs, from the features of each agent's label horizon (the teacher,
+    detached) to those of every other sub-decoder it ran through (the student), and the pair count
+    (the KL term is their ratio, 0 without pairs)."""
     bank = fsn.bank
     best = torch.where(labels > 0, bank.route(labels.clamp(min=1)), -1)
     ran = {g.horizon: g for g in groups if len(g.index) == len(labels)}  # groups that saw every agent
@@ -88,4 +112,4 @@ def kl_term(fsn: FlexiSteps, call: DecoderCall, groups: Sequence[RoutedGroup], l
                     teacher = bank.run_agents(f, call, agents, len(labels), *fsn.backbone.routing()).features
             total = total + kl_distillation(_features(group, rows), teacher, temperature) * len(rows)
             count += len(rows)
-    return total / max(count, 1)
+    return total, count

@@ -1,8 +1,9 @@
-"""FSN trains through forward, so DistributedDataParallel all-reduces its gradients: two CPU processes
-(gloo, loopback) with batch b each end with the parameters of one process trained on both batches."""
+"""Training goes through forward, so DistributedDataParallel all-reduces its gradients; with ``reduce`` (a sum
+over ranks) every mean is taken over the whole batch. Two CPU processes (gloo, loopback), each with its own
+batch of real, unequal scenes (partial futures, unlabelled agents), end with the parameters of one process
+trained on the joined batches: FSN's objective and the backbone's own loss (the IR stage)."""
 import socket
 
-import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -24,21 +25,36 @@ def build():
     return fsn.prepare_training()
 
 
-def train(fsn, forward, batches, labels):
+def train(fsn, batches, labels, ddp=False, reduce=None):
+    """STEPS of AdamW on FSN's objective, then STEPS on the backbone's own loss (the IR stage's, its decoder
+    trainable again); the final state_dict. ``ddp``: through DistributedDataParallel wrappers."""
+    wrap = torch.nn.parallel.DistributedDataParallel if ddp else (lambda module: module)
+    forward = wrap(fsn)
     optimizer = torch.optim.AdamW([p for p in fsn.parameters() if p.requires_grad], lr=1e-3)
     for batch, label in zip(batches, labels):
         optimizer.zero_grad()
-        forward(batch, labels=label, mode="loss", route="all", lambda_kl=0.5)["total"].backward()
+        forward(batch, labels=label, mode="loss", route="all", lambda_kl=0.5, reduce=reduce)["total"].backward()
+        optimizer.step()
+    fsn.backbone.decoder.requires_grad_(True)
+    own = wrap(fsn.backbone)
+    optimizer = torch.optim.AdamW(fsn.backbone.parameters(), lr=1e-3)
+    for batch in batches:
+        optimizer.zero_grad()
+        fsn.fsn.backbone.training_loss(batch, 30, forward=own, reduce=reduce)["total"].backward()
         optimizer.step()
     return {k: v.detach().clone() for k, v in fsn.state_dict().items()}
+
+
+def all_sum(values):
+    values = values.clone()
+    dist.all_reduce(values)
+    return values
 
 
 def rank_main(rank, port, per_rank, labels, out):
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
     torch.set_num_threads(1)
-    fsn = build()
-    ddp = torch.nn.parallel.DistributedDataParallel(fsn)
-    out[rank] = train(fsn, ddp, per_rank[rank], labels[rank])
+    out[rank] = train(build(), per_rank[rank], labels[rank], ddp=True, reduce=all_sum)
     dist.destroy_process_group()
 
 
@@ -48,37 +64,29 @@ def free_port():
         return s.getsockname()[1]
 
 
-def equal_halves(samples):
-    """Per step, two batches of the same agent count (so the mean over both = the mean of the means);
-    futures fully valid and every agent labelled, so every agent weighs the same in every loss term."""
-    for sample in samples:
-        sample.fut_valid[:] = True
-        sample.hist, sample.fut, sample.lanes = sample.hist.double(), sample.fut.double(), sample.lanes.double()
-        sample.origin, sample.theta = sample.origin.double(), sample.theta.double()
-    by_size = {}
-    for sample in samples:
-        by_size.setdefault(sample.num_nodes, []).append(sample)
-    pairs = [group[i:i + 2] for group in by_size.values() for i in range(0, len(group) - 1, 2)]
-    if len(pairs) < STEPS:
-        pytest.skip("not enough scenes of equal agent counts")
-    return pairs[:STEPS]
+def as_double(sample):
+    sample = sample.clone()
+    for key in ("hist", "fut", "lanes", "origin", "theta"):
+        sample[key] = sample[key].double()
+    return sample
 
 
 def test_two_ddp_processes_equal_one_process_on_the_joined_batch(example_samples):
-    pairs = equal_halves([s.clone() for s in example_samples])
+    samples = [as_double(s) for s in example_samples]
+    per_rank = [[Batch.from_data_list(samples[4 * i + 2 * r: 4 * i + 2 * r + 2]) for i in range(STEPS)] for r in (0, 1)]
+    assert len({b.num_nodes for rank in per_rank for b in rank}) > 1  # unequal batches
+    assert not all(bool(b.fut_valid.all()) for rank in per_rank for b in rank)  # partial futures
     g = torch.Generator().manual_seed(1)
-    labels = [[torch.tensor(HORIZONS)[torch.randint(0, 3, (p.num_nodes,), generator=g)] for p in pair] for pair in pairs]
-    per_rank = [[Batch.from_data_list([pair[r]]) for pair in pairs] for r in (0, 1)]
-    per_label = [[lab[r] for lab in labels] for r in (0, 1)]
+    labels = [[torch.tensor((-1,) + HORIZONS)[torch.randint(0, 4, (b.num_nodes,), generator=g)] for b in rank]
+              for rank in per_rank]
     out = mp.Manager().dict()
-    mp.start_processes(rank_main, args=(free_port(), per_rank, per_label, out), nprocs=2, start_method="spawn")
-    joined = build()
-    single = train(joined, joined, [Batch.from_data_list(list(pair)) for pair in pairs],
-                   [torch.cat(lab) for lab in labels])
+    mp.start_processes(rank_main, args=(free_port(), per_rank, labels, out), nprocs=2, start_method="spawn")
+    single = train(build(), [Batch.from_data_list(samples[4 * i: 4 * i + 4]) for i in range(STEPS)],
+                   [torch.cat([labels[0][i], labels[1][i]]) for i in range(STEPS)])
     initial = build().state_dict()
-    moved = 0
     for key, value in single.items():
         torch.testing.assert_close(out[0][key], out[1][key], rtol=0, atol=1e-12, msg=f"ranks differ at {key}")
         torch.testing.assert_close(out[0][key], value, rtol=0, atol=1e-6, msg=f"DDP differs from one process at {key}")
-        moved += not torch.equal(value, initial[key])
-    assert moved > 0.5 * len(single)  # the steps trained most tensors
+    moved = [key for key, value in single.items() if not torch.equal(value, initial[key])]
+    assert len(moved) > 0.5 * len(single)
+    assert any(key.startswith("backbone.decoder.") for key in moved)  # the IR-stage steps trained it too

@@ -29,16 +29,18 @@ def to_scene_frame(points: Tensor, theta: Tensor, origin: Tensor) -> Tensor:
 
 def best_mode_loss(traj: Tensor, logits: Tensor, future: Tensor, valid: Tensor) -> dict[str, Tensor]:
     """Winner-takes-all: SmoothL1 on the mode closest to the ground truth (summed L2 over valid steps),
-    cross-entropy towards that mode. traj [n, K, f, 2], logits [n, K], future [n, f, 2], valid [n, f]."""
+    cross-entropy towards that mode. traj [n, K, f, 2], logits [n, K], future [n, f, 2], valid [n, f].
+    ``counts``: the valid steps and the agents the two means are over."""
     has = valid.any(1)
     if not bool(has.any()):
         zero = traj.sum() * 0.0
-        return {"reg": zero, "cls": zero}
+        return {"reg": zero, "cls": zero, "counts": {"reg": 0, "cls": 0}}
     l2 = ((traj - future[:, None]).norm(dim=-1) * valid[:, None]).sum(-1)  # [n, K]
     best = l2.argmin(1)
     chosen = traj[torch.arange(len(traj)), best]  # [n, f, 2]
     reg = F.smooth_l1_loss(chosen[valid], future[valid], reduction="none").sum(-1).mean()
-    return {"reg": reg, "cls": F.cross_entropy(logits[has], best[has])}
+    return {"reg": reg, "cls": F.cross_entropy(logits[has], best[has]),
+            "counts": {"reg": valid.sum(), "cls": has.sum()}}
 
 
 class ExampleAdapter:

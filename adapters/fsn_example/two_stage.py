@@ -149,7 +149,8 @@ class TwoStageAdapter(ExampleAdapter):
             zero = proposal.sum() * 0.0
             return {"reg": zero, "cls": zero}
         best, reg, has = _best_mode_terms(proposal, future, valid)
-        return {"reg": reg, "cls": F.nll_loss(probs[has].clamp(min=1e-9).log(), best[has])}
+        return {"reg": reg, "cls": F.nll_loss(probs[has].clamp(min=1e-9).log(), best[has]),
+                "counts": {"reg": valid.sum(), "cls": has.sum()}}
 
     @hookimpl
     def fsn_backbone_loss(self, model, batch, output, horizon):
@@ -161,7 +162,7 @@ class TwoStageAdapter(ExampleAdapter):
         chosen = output["refined"][torch.arange(len(best)), best]
         reg_refined = F.smooth_l1_loss(chosen[valid], future[valid], reduction="none").sum(-1).mean()
         cls = F.nll_loss(output["probs"][has].clamp(min=1e-9).log(), best[has])
-        return {"reg": reg_proposal + reg_refined, "cls": cls}
+        return {"reg": reg_proposal + reg_refined, "cls": cls, "counts": {"reg": valid.sum(), "cls": has.sum()}}
 
     @hookimpl
     def fsn_build_model(self, options, horizon):

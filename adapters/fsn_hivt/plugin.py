@@ -35,14 +35,15 @@ def agent_frame_future(batch, index, horizon: int) -> tuple[torch.Tensor, torch.
 def hivt_loss(y_hat: torch.Tensor, pi: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> dict:
     """HiVT's loss: Laplace NLL of the best mode (summed L2 over valid steps) and soft-target cross-entropy.
 
-    y_hat [K, n, f, 4], pi [n, K], target [n, f, 2], valid [n, f].
+    y_hat [K, n, f, 4], pi [n, K], target [n, f, 2], valid [n, f]. ``counts``: the valid steps and the
+    agents the two means are over.
     """
     l2 = (torch.norm(y_hat[..., :2] - target, dim=-1) * valid).sum(-1)  # [K, n]
     best = l2.argmin(0)
     chosen = y_hat[best, torch.arange(y_hat.shape[1])]  # [n, f, 4]
     if not bool(valid.any()):
         zero = y_hat.sum() * 0.0
-        return {"reg": zero, "cls": zero}
+        return {"reg": zero, "cls": zero, "counts": {"reg": 0, "cls": 0}}
     loc, scale = chosen[valid].chunk(2, dim=-1)
     scale = scale.clone()
     with torch.no_grad():
@@ -52,7 +53,7 @@ def hivt_loss(y_hat: torch.Tensor, pi: torch.Tensor, target: torch.Tensor, valid
     has = steps > 0
     soft = F.softmax(-l2[:, has] / steps[has], dim=0).t().detach()
     cls = torch.sum(-soft * F.log_softmax(pi[has], dim=-1), dim=-1).mean()
-    return {"reg": reg, "cls": cls}
+    return {"reg": reg, "cls": cls, "counts": {"reg": valid.sum(), "cls": has.sum()}}
 
 
 class HiVTAdapter:
