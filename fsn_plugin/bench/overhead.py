@@ -1,23 +1,29 @@
 """``fsn bench overhead``: what FSN costs on top of a backbone, measured side by side on the same batches.
 
-Training step (forward, loss, backward, AdamW step): the plain backbone with its own loss against FSN
-(encoder once, every bank sub-decoder with the backbone's loss, KL; the protocol's ``route: all``).
-Memory: tensors autograd saves for backward plus weights, gradients and AdamW state (on CUDA, also
-``max_memory_allocated``). Inference: the plain backbone at F steps against FSN's adaptive mode (APM,
-then only the chosen sub-decoders). Steps alternate between the two so drift hits both alike.
+Training step (forward, loss, backward, AdamW step): the plain backbone's own ``forward`` and its loss
+(no FSN hooks on it) against FSN through ``FSNModel.forward(mode="loss")`` (encoder once, every bank
+sub-decoder with the backbone's loss, KL; the protocol's ``route: all``, backbone decoder and APM
+frozen). Memory: tensors autograd saves for backward plus weights, gradients and AdamW state of what
+is trained (on CUDA, also ``max_memory_allocated``). Inference: the plain backbone's forward at F steps
+against FSN's adaptive mode (APM, then only the chosen sub-decoders), with the APM fitted first to
+labels of these batches (constant-velocity predictions scored by Fréchet), so it routes as a trained
+APM does, not at random. Steps alternate between the two so drift hits both alike.
 """
 from __future__ import annotations
 
 import copy
+import os
 import statistics
 import time
 
 import torch
+from torch import Tensor
 
+from fsn_plugin.baselines import constant_velocity
 from fsn_plugin.bench._common import shared_data_root
 from fsn_plugin.plugins import AdapterManager
-from fsn_plugin.backbone import BackboneView
-from fsn_plugin.retrofit import FlexiSteps
+from fsn_plugin.retrofit import FlexiSteps, retrofit
+from fsn_plugin.score.scores import horizon_labels, horizon_scores
 from fsn_plugin.types import move_batch
 
 BANK = (5, 10, 15, 20, 25, 30)
@@ -59,29 +65,57 @@ def _batches(manager: AdapterManager, options: dict, count: int, size: int, devi
     return [move_batch(manager.hook.fsn_collate(samples=samples[i: i + size]), device) for i in range(0, len(samples), size)]
 
 
+def _labels(fsn: FlexiSteps, batch) -> Tensor:
+    """[N] label horizons (Eq. 8, Fréchet score) of a constant-velocity prediction: a real-data label mix
+    (straight movers label long, turning ones short) that needs no trained model; -1 where none."""
+    target = fsn.backbone.targets(batch)
+    cv = constant_velocity(target.history, target.history_valid, target.future.shape[1])
+    return horizon_labels(horizon_scores(cv, target.future, BANK, gt_mask=target.valid), BANK)
+
+
+def _fit_apm(fsn: FlexiSteps, batches: list, labels: list, steps: int) -> float:
+    """Fit the APM to ``labels`` on the frozen encoder's latents (the protocol's APM stage in small);
+    return its accuracy on the labelled agents."""
+    with torch.no_grad():
+        latent = torch.cat([fsn.backbone.encode(b)[0] for b in batches])
+    target = torch.cat(labels)
+    optimizer = torch.optim.Adam(fsn.apm.parameters(), lr=3e-3)
+    for _ in range(steps):
+        loss = fsn.apm.loss(fsn.apm(latent), target)["total"]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    labelled = target >= 0
+    return float((fsn.apm.predict(latent)[labelled] == target[labelled]).double().mean())
+
+
 def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cpu") -> str:
     device = torch.device(device)
     manager = AdapterManager(adapter)
     options = manager.hook.fsn_model_options()
     batches = _batches(manager, options, 2 if quick else 4, 8 if quick else 16, device)
+    horizon = options["future_steps"]
     torch.manual_seed(0)
-    plain = BackboneView(manager.hook.fsn_build_model(options=options, horizon=options["future_steps"]).to(device), manager)
-    model = copy.deepcopy(plain.model)
-    fsn = FlexiSteps(model, manager.adapter, BANK).to(device)
-    fsn.warm_start_bank()
-    plain_opt = torch.optim.AdamW(plain.model.parameters(), lr=1e-4)
-    fsn_opt = torch.optim.AdamW(list(model.parameters()) + list(fsn.parameters()), lr=1e-4)
-    generator = torch.Generator().manual_seed(0)
-    labels = [torch.tensor(BANK)[torch.randint(0, len(BANK), (fsn.backbone.targets(b).future.shape[0],),
-                                               generator=generator)].to(device) for b in batches]
+    plain = manager.hook.fsn_build_model(options=options, horizon=horizon).to(device)  # no FSN hooks on it
+    fsn = retrofit(copy.deepcopy(plain), manager.adapter, BANK).to(device)
+    fsn.fsn.warm_start_bank()
+    labels = [_labels(fsn.fsn, b) for b in batches]
+    accuracy = _fit_apm(fsn.fsn, batches, labels, 60 if quick else 300)
+    fsn.prepare_training()  # FSN's stage: backbone decoder and fitted APM frozen, encoder and bank trained
+    plain_opt = torch.optim.AdamW(plain.parameters(), lr=1e-4)
+    fsn_opt = torch.optim.AdamW([p for p in fsn.parameters() if p.requires_grad], lr=1e-4)
 
-    def plain_step(batch, _):
-        output, index = plain.decoder_output(batch)
-        terms = plain.loss(batch, output, index, options["future_steps"])
+    def plain_step(batch, _):  # the backbone's own forward and loss, as its trainer would run them
+        output = plain(batch if isinstance(batch, torch.Tensor) else copy.copy(batch))
+        terms = manager.hook.fsn_backbone_loss(model=plain, batch=batch, output=output, horizon=horizon)
+        if terms is None:
+            agents = manager.hook.fsn_targets(model=plain, batch=batch).future.shape[0]
+            terms = manager.hook.fsn_loss(model=plain, batch=batch, output=output,
+                                          index=torch.arange(agents, device=device), horizon=horizon)
         return terms["reg"] + terms["cls"], plain_opt
 
-    def fsn_step(batch, batch_labels):
-        return fsn.losses(batch, batch_labels, route="all", lambda_kl=0.5)["total"], fsn_opt
+    def fsn_step(batch, batch_labels):  # through FSNModel.forward, as the protocol (and DDP) trains it
+        return fsn(batch, labels=batch_labels, mode="loss", route="all", lambda_kl=0.5)["total"], fsn_opt
 
     def timed(step, batch, batch_labels):
         if device.type == "cuda":
@@ -107,13 +141,15 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
                 if r:
                     train[name].append(result)
     infer = {"plain": [], "fsn": []}
-    plain.model.eval()
-    model.eval()
+    plain.eval()
     fsn.eval()
+    groups = []
     with torch.no_grad():
+        for batch in batches:
+            groups.append(len(torch.unique(fsn(batch).horizon)))
         for r in range(rounds * 2 + 1):
             for batch in batches:
-                for name, run in (("plain", lambda b: plain.model(b)), ("fsn", lambda b: fsn(b))):
+                for name, run in (("plain", lambda b: plain(b)), ("fsn", lambda b: fsn(b))):
                     if device.type == "cuda":
                         torch.cuda.synchronize()
                     began = time.perf_counter()
@@ -124,10 +160,10 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
                         infer[name].append(time.perf_counter() - began)
     median = {name: statistics.median(t for t, _, _ in values) for name, values in train.items()}
     saved = {name: max(b for _, b, _ in values) for name, values in train.items()}
-    state = {"plain": _state_bytes([plain.model]), "fsn": _state_bytes([model, fsn])}
+    state = {"plain": _state_bytes([plain]), "fsn": _state_bytes([fsn])}
     latency = {name: statistics.median(values) for name, values in infer.items()}
     mb = 1 / 2 ** 20
-    agents = sum(fsn.backbone.targets(b).future.shape[0] for b in batches) / len(batches)
+    agents = sum(len(b) for b in labels) / len(batches)
     lines = [f"adapter {adapter} on {device}, {len(batches)} batches of {batches[0].num_graphs if hasattr(batches[0], 'num_graphs') else '?'} "
              f"Argoverse 1 sequences ({agents:.0f} agents per batch), bank {BANK}, route all, lambda 0.5",
              "", "| | plain | FSN | FSN / plain | goal |", "|---|---|---|---|---|",
@@ -144,4 +180,10 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
                      f"{peak['fsn'] / peak['plain']:.2f}x | <= 1.3x |")
     lines.append(f"| inference, adaptive vs plain at F (ms) | {latency['plain'] * 1e3:.1f} | {latency['fsn'] * 1e3:.1f} | "
                  f"{latency['fsn'] / latency['plain']:.2f}x | <= 1.1x |")
+    flat = torch.cat(labels)
+    mix = {str(f): int((flat == f).sum()) for f in BANK} | {"none": int((flat < 0).sum())}
+    lines += ["", f"APM fitted to constant-velocity Fréchet labels {mix}: accuracy {accuracy:.2f}; adaptive "
+              f"inference ran {statistics.mean(groups):.1f} sub-decoders per batch (of {len(BANK)})",
+              f"threads: torch {torch.get_num_threads()}; 1-minute load average {os.getloadavg()[0]:.1f} at the end "
+              f"(above {os.cpu_count()}: other jobs shared the cores)"]
     return "\n".join(lines)
