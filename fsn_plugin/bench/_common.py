@@ -19,14 +19,15 @@ def shared_data_root() -> Path:
     return Path(os.environ.get("FSN_SHARED_DATA", CHECKOUT.parent / "shared" / "data"))
 
 
-def best_of(fn, repeats: int = 3) -> float:
-    """The fastest of ``repeats`` timed calls of ``fn()`` (wall-clock seconds), after one warm-up call."""
+def best_of(fn, repeats: int = 3, clock=time.perf_counter) -> float:
+    """The fastest of ``repeats`` timed calls of ``fn()`` (seconds of ``clock``: wall-clock by default,
+    ``time.process_time`` for the CPU time of all this process's threads), after one warm-up call."""
     fn()
     times = []
     for _ in range(repeats):
-        began = time.perf_counter()
+        began = clock()
         fn()
-        times.append(time.perf_counter() - began)
+        times.append(clock() - began)
     return min(times)
 
 

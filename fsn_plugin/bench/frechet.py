@@ -11,6 +11,7 @@ agent observed in the history is labelled) and extrapolated to the whole train s
 from __future__ import annotations
 
 import os
+import time
 
 import numba
 import numpy as np
@@ -189,23 +190,28 @@ def _label_table(rng: np.random.Generator, quick: bool) -> list[str]:
     agents = sum(len(p) for p, _ in timed)
     batches = _label_batches(timed, 32, rng)
     total_agents = AV1_TRAIN_SEQUENCES * per_sequence
+    cores = os.cpu_count() or 1
     lines = [f"agents labelled per sequence: {per_sequence:.1f} (every agent observed in the history, mean over "
              f"{files} shared train files)", "",
              f"| labelling Argoverse 1 train ({AV1_TRAIN_SEQUENCES:,} sequences x {per_sequence:.1f} agents x "
-             f"{MODES} modes x {len(HORIZONS)} horizons, fp32) | DPs per agent | measured on | extrapolated | goal |",
-             "|---|---|---|---|---|"]
+             f"{MODES} modes x {len(HORIZONS)} horizons, fp32) | DPs per agent | measured on "
+             f"{len(timed)} sequences, {agents} agents: wall / CPU (s) | extrapolated: wall / CPU over {cores} cores (s) "
+             "| goal |", "|---|---|---|---|---|"]
     cells = {"it": sum(f * f for f in HORIZONS), "ir": 30 * 30}
     extrapolated = {}
     for source, label in (("it", f"IT source (one model per horizon: one {HORIZONS[0]}..{HORIZONS[-1]}-step DP each)"),
                           ("ir", "IR source (one 30-step prefix DP gives every horizon)")):
-        seconds = best_of(lambda: _label(batches, source))
-        extrapolated[source] = seconds * total_agents / agents
-        lines.append(f"| {label} | {MODES * (len(HORIZONS) if source == 'it' else 1)} ({cells[source]:,} cells per mode) "
-                     f"| {len(timed)} sequences, {agents} agents: {seconds:.2f} s | {extrapolated[source]:.0f} s | "
+        wall = best_of(lambda: _label(batches, source))
+        cpu = best_of(lambda: _label(batches, source), clock=time.process_time)
+        scale = total_agents / agents
+        extrapolated[source] = (wall * scale, cpu * scale / cores)
+        lines.append(f"| {label} | {MODES * (len(HORIZONS) if source == 'it' else 1)} ({cells[source]:,} cells per "
+                     f"mode) | {wall:.2f} / {cpu:.2f} | {wall * scale:.0f} / {cpu * scale / cores:.0f} | "
                      f"{'< 120 s' if source == 'it' else ''} |")
-    verdict = "met" if extrapolated["it"] < LABEL_GOAL_S else "missed"
-    lines += ["", f"goal: IT labels for Argoverse 1 train in < {LABEL_GOAL_S:.0f} s -> extrapolated "
-              f"{extrapolated['it']:.0f} s ({verdict})"]
+    wall, ideal = extrapolated["it"]
+    lines += ["", f"goal: IT labels for Argoverse 1 train in < {LABEL_GOAL_S:.0f} s -> extrapolated {wall:.0f} s wall-clock "
+              f"({'met' if wall < LABEL_GOAL_S else 'missed'}); {ideal:.0f} s from the CPU time spread over {cores} "
+              f"cores, what an otherwise idle machine would take ({'met' if ideal < LABEL_GOAL_S else 'missed'})"]
     return lines
 
 

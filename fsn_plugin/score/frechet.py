@@ -4,11 +4,11 @@
 The DP runs on squared distances and takes one square root at the end (the same value, fewer roots).
 
 Two backends compute the same numbers:
-- ``numba`` (CPU, planar curves d = 2): the pairs of a chunk are laid side by side, one SIMD lane each, and the table is
-  swept row by row with fixed-width inner loops; chunks run in parallel on all cores. The fast path for
-  labelling whole datasets.
-- ``torch`` (any device, CUDA included, any point dimension d): the table is swept by anti-diagonals with whole-batch
-  tensor operations.
+- ``numba`` (CPU, planar curves d = 2): the pairs of a chunk are laid side by side, one SIMD lane each,
+  and the table is swept row by row with fixed-width inner loops; chunks run in parallel on all cores.
+  The fast path for labelling whole datasets.
+- ``torch`` (any device, CUDA included, any point dimension d): the table is swept by anti-diagonals
+  with whole-batch tensor operations.
 """
 from __future__ import annotations
 
