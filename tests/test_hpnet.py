@@ -43,6 +43,13 @@ def test_state_dict_is_the_official_one(variant, name, count):
     print(f"HPNet-{variant}: {count:,} parameters")
 
 
+def test_parameter_counts_command(capsys):
+    from fsn_hpnet.bench import main
+
+    assert main(["params"]) == 0
+    assert capsys.readouterr().out.strip() == '{"argoverse": 4069881, "interaction": 5310328}'
+
+
 def test_bad_hyper_parameters():
     with pytest.raises(ValueError, match="unknown variant 'nuscenes'"):
         HPNet("nuscenes")
@@ -98,8 +105,14 @@ def test_transform_on_real_argoverse1(av1_scenes, av1_batch):
     ends = np.array([scene.lanes.centerline(k)[-1] for k in pred[0].tolist()])
     starts = np.array([scene.lanes.centerline(k)[0] for k in pred[1].tolist()])
     assert np.abs(ends - starts).max() < 0.1
-    kept = hpnet_argoverse_transform(scene, AV1_OPTIONS)["agent"]
-    assert kept.num_nodes == 6 and scene.object_types[rows][0] != "" and bool(kept.visible_mask[kept.agent_index, 19])
+    kept = hpnet_argoverse_transform(scene, AV1_OPTIONS)
+    last = np.array([np.flatnonzero(scene.valid[r, :20])[-1] for r in rows])
+    gap = np.linalg.norm(scene.positions[rows, last] - scene.positions[rows[agent.agent_index], 19], axis=-1)
+    must = scene.focal[rows] | scene.scored[rows] | (rows == scene.av_index)
+    nearest = np.flatnonzero(~must)[np.argsort(gap[~must])[: 6 - must.sum()]]
+    expected = np.sort(np.concatenate([np.flatnonzero(must), nearest]))
+    assert kept["agent"].num_nodes == 6
+    assert np.allclose(kept["agent"].position[:, :20].numpy(), agent.position[expected, :20].numpy())
     assert av1_batch["agent"].num_nodes == 12 and int(av1_batch["lane"].batch.max()) == 1
 
 
@@ -119,6 +132,23 @@ def test_transform_uses_map_topology_where_the_format_has_it(real_data):
     assert geometric.lane_topology == "geometric"
     with pytest.raises(ValueError, match="lane_topology: 'roads'"):
         hpnet_argoverse_transform(scene, {"num_historical_steps": 50, "num_future_steps": 60, "lane_topology": "roads"})
+
+
+def test_interaction_transform_on_the_shared_scenario(real_data, interaction_batch):
+    from fsn_plugin.data.interaction import InteractionReader
+
+    source = real_data / "interaction-testscenario"
+    scene = InteractionReader(source, location="TestScenarioForScripts").read(source / "vehicle_tracks_000.csv").scenes[0]
+    data = hpnet_interaction_transform(scene, INTERACTION_OPTIONS)
+    agent, rows = data["agent"], np.flatnonzero(scene.valid[:, :10].any(1))
+    seen = agent.visible_mask[:, :10]
+    assert np.allclose(agent.velocity_length[seen].numpy(), np.linalg.norm(scene.velocity[rows, :10], axis=-1)[seen.numpy()],
+                       atol=1e-4)
+    assert np.allclose(agent.heading[agent.visible_mask].numpy(), scene.heading[rows][scene.valid[rows]], atol=1e-5)
+    assert np.array_equal(agent.category.numpy(), scene.scored[rows].astype(np.uint8))
+    assert np.allclose(agent.length.numpy(), scene.size[rows, 0]) and (agent.type == 0).all()
+    assert data.lane_topology == "map" and (data["polyline"].side == 1).all()
+    assert interaction_batch["agent"].visible_mask.shape[1] == 40
 
 
 def test_transform_rejects_a_scene_without_focal_agent(av1_scenes):
@@ -245,11 +275,14 @@ def test_official_and_ours_give_the_same_outputs_and_loss(official_repo, variant
     theirs.log = lambda *args, **kwargs: None
     ours = HPNet(variant, hidden_dim=32).eval()
     ours.load_state_dict(theirs.state_dict(), strict=True)
+    latents = {}
+    for name, model in (("ours", ours), ("theirs", theirs)):  # the proposal latent m_embs, where FSN reads it
+        model.Backbone.traj_propose.register_forward_pre_hook(lambda module, args, name=name: latents.update({name: args[0]}))
     with torch.no_grad():
         # float32: equal up to rounding, which the refinement stage amplifies (its edges' directions come from
         # differences of nearby proposal points); float64 shows that both compute the same function
         narrow = [(x - y).abs().max().item() for x, y in zip(ours(batch), theirs(batch.clone()))]
-        assert max(narrow) < 1e-3
+        assert max(narrow) < 1e-3 and torch.allclose(latents["ours"], latents["theirs"], atol=1e-4)
         assert torch.allclose(ours.loss(batch)["total"], theirs.training_step(batch.clone(), 0), rtol=1e-4)
         ours.double(), theirs.double()
         wide = _double(batch)
@@ -259,3 +292,26 @@ def test_official_and_ours_give_the_same_outputs_and_loss(official_repo, variant
         assert torch.allclose(ours.loss(wide, outputs)["total"], theirs.training_step(wide.clone(), 0), rtol=1e-9)
     print(f"HPNet-{variant} vs official, max |difference| of {len(differences)} outputs: float32 {max(narrow):.2e}, "
           f"float64 {max(differences):.2e}")
+
+
+def test_step_benchmark_and_edge_counts(official_repo, av1_scenes, av1_batch):
+    from fsn_hpnet.bench import attention_edges, training_step_times
+    from fsn_hpnet.official import import_official, official_hparams
+
+    official = import_official(official_repo, "argoverse").HPNet(**official_hparams("argoverse", **SMALL)).eval()
+    theirs = {}
+    for name, module in official.named_modules():
+        if type(module).__name__ == "GraphAttention":
+            module.register_forward_pre_hook(
+                lambda module, args, kwargs, name=name: theirs.update({name: int(kwargs["edge_index"].shape[1])}),
+                with_kwargs=True)
+    with torch.no_grad():
+        official(av1_batch.clone())
+    ours = HPNet("argoverse", **SMALL)
+    ours.load_state_dict(official.state_dict())
+    assert {name: count["official"] for name, count in attention_edges(av1_batch, ours).items()} == theirs
+
+    batch = Batch.from_data_list([hpnet_argoverse_transform(av1_scenes[0], {**ARGOVERSE_OPTIONS, "max_agents": 3})])
+    result = training_step_times(batch, official_repo, hidden_dim=16, repeats=1)
+    assert result["agents"] == 3 and set(result["cpu"]) == {"official", "ours", "official_median", "ours_median", "ratio"}
+    assert all(t > 0 for t in result["wall"]["official"] + result["wall"]["ours"]) and result["cpu"]["ratio"] > 0

@@ -1,7 +1,8 @@
 """This HPNet against the official code: parameter counts and the training-step time on the same batch.
 
     python -m fsn_hpnet.bench params
-    python -m fsn_hpnet.bench step --repo /path/to/HPNet [--hidden 64] [--scenes 4] [--max-agents 26]
+    python -m fsn_hpnet.bench edges [--scenes 4] [--max-agents 26]
+    python -m fsn_hpnet.bench step --repo /path/to/HPNet [--hidden 64] [--scenes 4] [--max-agents 26] [--threads 1]
 
 ``step`` builds both models with the same weights and times, alternately, one training step of each
 (forward, the authors' loss, backward, AdamW step) on the same batch of Argoverse 1 scenes (the first
@@ -43,21 +44,50 @@ def parameter_counts() -> dict[str, int]:
     return {variant: sum(p.numel() for p in HPNet(variant).parameters()) for variant in ("argoverse", "interaction")}
 
 
-def _step(model, batch, optimizer, official: bool) -> float:
-    start = time.perf_counter()
+def attention_edges(batch: Batch, model: HPNet | None = None) -> dict[str, dict[str, int]]:
+    """Per attention of ``model`` (default: a fresh small Argoverse HPNet) on ``batch``: the edges it runs
+    (``ours``) and the edges the authors' code runs for the same attention and weights (``official``: K per
+    (agent, step) edge where ours shares an edge among the K modes). The refinement stage's lane and agent
+    edges depend on the proposals, hence on the weights."""
+    from fsn_hpnet.model import GraphAttention
+
+    model = (HPNet("argoverse", hidden_dim=16, num_heads=2) if model is None else model).eval()
+    counts = {}
+
+    def count(name):
+        def hook(module, args, kwargs):
+            edges = int(args[1].shape[1])
+            dst = args[0][1] if isinstance(args[0], tuple) else args[0]
+            counts[name] = {"ours": edges, "official": edges * (dst.shape[1] if dst.dim() == 3 else 1)}
+        return hook
+
+    hooks = [module.register_forward_pre_hook(count(name), with_kwargs=True)
+             for name, module in model.named_modules() if isinstance(module, GraphAttention)]
+    with torch.no_grad():
+        model(batch)
+    for hook in hooks:
+        hook.remove()
+    return counts
+
+
+def _step(model, batch, optimizer, official: bool) -> tuple[float, float]:
+    """(wall, CPU) seconds of one training step."""
+    wall, cpu = time.perf_counter(), time.process_time()
     loss = model.training_step(batch.clone(), 0) if official else model.loss(batch)["total"]
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
-    return time.perf_counter() - start
+    return time.perf_counter() - wall, time.process_time() - cpu
 
 
 def training_step_times(batch: Batch, repo: str | Path, hidden_dim: int = 64, repeats: int = 3,
                         seed: int = 0) -> dict:
     """Seconds per training step of the official HPNet (Argoverse) and of this one, same weights and batch.
 
-    Returns ``{"official": [s, ...], "ours": [...], "official_median", "ours_median", "ratio"}`` (ratio:
-    ours / official, medians), plus the batch's agent and lane counts and the thread count.
+    Returns, for ``wall`` (elapsed) and ``cpu`` (this process's CPU time, all threads: the fairer measure
+    on a machine shared with other jobs) seconds, ``{"official": [s, ...], "ours": [...], "official_median",
+    "ours_median", "ratio"}`` (ratio: ours / official, of the medians), plus the batch's agent and lane
+    counts, the hidden size and the thread count.
     """
     from fsn_hpnet.official import import_official, official_hparams
 
@@ -69,15 +99,17 @@ def training_step_times(batch: Batch, repo: str | Path, hidden_dim: int = 64, re
     ours.load_state_dict(theirs.state_dict(), strict=True)
     optimizers = {name: torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=1e-4)
                   for name, model in (("official", theirs), ("ours", ours))}
-    times = {"official": [], "ours": []}
+    times = {clock: {"official": [], "ours": []} for clock in ("wall", "cpu")}
     for round_ in range(repeats + 1):
         for name, model in (("official", theirs), ("ours", ours)):
             seconds = _step(model, batch, optimizers[name], name == "official")
             if round_:
-                times[name].append(seconds)
-    result = {**times, "official_median": statistics.median(times["official"]),
-              "ours_median": statistics.median(times["ours"])}
-    result["ratio"] = result["ours_median"] / result["official_median"]
+                for clock, value in zip(("wall", "cpu"), seconds):
+                    times[clock][name].append(round(value, 3))
+    result = {}
+    for clock, runs in times.items():
+        medians = {f"{name}_median": statistics.median(values) for name, values in runs.items()}
+        result[clock] = {**runs, **medians, "ratio": round(medians["ours_median"] / medians["official_median"], 3)}
     result.update(agents=int(batch["agent"].num_nodes), lanes=int(batch["lane"].num_nodes), hidden_dim=hidden_dim,
                   threads=torch.get_num_threads())
     return result
@@ -87,19 +119,29 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m fsn_hpnet.bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("params", help="parameter counts at the authors' defaults")
+    edges = sub.add_parser("edges", help="edges per attention on the benchmark batch, ours and the official code's")
     step = sub.add_parser("step", help="training-step time, this HPNet vs the official checkout")
     step.add_argument("--repo", default=os.environ.get("FSN_HPNET_REPO"), help="official checkout ($FSN_HPNET_REPO)")
-    step.add_argument("--data", default=os.environ.get("FSN_SHARED_DATA", "../shared/data"))
     step.add_argument("--hidden", type=int, default=64)
-    step.add_argument("--scenes", type=int, default=4)
-    step.add_argument("--max-agents", type=int, default=26)
     step.add_argument("--repeats", type=int, default=3)
+    step.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    for command in (step, edges):
+        command.add_argument("--data", default=os.environ.get("FSN_SHARED_DATA", "../shared/data"))
+        command.add_argument("--scenes", type=int, default=4)
+        command.add_argument("--max-agents", type=int, default=26)
     args = parser.parse_args(argv)
     if args.command == "params":
         print(json.dumps(parameter_counts()))
         return 0
+    if args.command == "edges":
+        counts = attention_edges(av1_batch(args.data, args.scenes, args.max_agents))
+        total = {side: sum(c[side] for c in counts.values()) for side in ("ours", "official")}
+        print(json.dumps({**counts, "total": total}))
+        return 0
     if not args.repo:
         parser.error("step: give --repo or set FSN_HPNET_REPO")
+    if args.threads:
+        torch.set_num_threads(args.threads)
     batch = av1_batch(args.data, args.scenes, args.max_agents)
     result = training_step_times(batch, args.repo, args.hidden, args.repeats)
     print(json.dumps(result))

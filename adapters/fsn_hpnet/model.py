@@ -115,6 +115,11 @@ class TwoLayerMLP(nn.Module):
         return self.mlp(input)
 
 
+def _joint(x: Tensor, first: nn.Linear, second: nn.Linear) -> Tensor:
+    """``cat([first(x), second(x)], -1)`` as one matmul."""
+    return F.linear(x, torch.cat([first.weight, second.weight]), torch.cat([first.bias, second.bias]))
+
+
 class GraphAttention(nn.Module):
     """Pre-norm multi-head attention along edges (keys and values plus an edge embedding), then a
     pre-norm feed-forward block; both residual from the normalised target.
@@ -156,10 +161,9 @@ class GraphAttention(nn.Module):
         src, dst = edge_index
         query = self.q(x_dst)
         query = query if query.shape[0] == 1 else pick(query, dst)
-        key, value = pick(self.k(x_src), src), pick(self.v(x_src), src)  # [E, (K,) D]
+        key, value = pick(_joint(x_src, self.k, self.v), src).chunk(2, -1)  # [E, (K,) D] each
         if self.has_edge_attr:
-            edge = self.mha_prenorm_edge(edge_attr)
-            edge_key, edge_value = self.edge_k(edge), self.edge_v(edge)  # [E, D]
+            edge_key, edge_value = _joint(self.mha_prenorm_edge(edge_attr), self.edge_k, self.edge_v).chunk(2, -1)
             if key.dim() == 3:  # one edge embedding for the K modes
                 edge_key, edge_value = edge_key.unsqueeze(1), edge_value.unsqueeze(1)
             key, value = key + edge_key, value + edge_value
