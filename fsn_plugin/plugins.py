@@ -53,7 +53,7 @@ class Registry:
         """(Re)run the registration hooks of every registered plugin, after the built-in scores."""
         self.adapters.clear()
         self.scores.clear()
-        builtin = self._registrar(self.scores, "fsn_plugin (built-in)", "fsn_register_scores")
+        builtin = self._registrar(self.scores, "built-in scores (fsn_plugin.score.scores)", "fsn_register_scores")
         for name, score in BUILTIN_SCORES.items():
             builtin(name, score)
         for hook, table in (("fsn_register_adapters", self.adapters), ("fsn_register_scores", self.scores)):
