@@ -52,3 +52,16 @@ def test_no_import_circles_between_bench_modules_nor_scores_and_plugins():
     assert not {m for m in _imports(package / "score" / "scores.py") if m.startswith("fsn_plugin.plugins")}
     for path in (package / "score").glob("*.py"):
         assert "fsn_plugin.plugins" not in _imports(path), path.name
+
+
+def test_the_ceiling_kernel_does_the_dp_cells_work():
+    # the streaming min/max visits every cell of every pair: its answers are the extreme squared distances
+    import numpy as np
+
+    from fsn_plugin.bench.frechet import _stream_min_max
+
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(37, 7, 2)), rng.normal(size=(37, 5, 2))
+    out = _stream_min_max(x, y, np.empty((37, 2)))
+    squared = ((x[:, :, None] - y[:, None]) ** 2).sum(-1).reshape(37, -1)
+    assert np.allclose(out[:, 0], squared.min(1)) and np.allclose(out[:, 1], squared.max(1))

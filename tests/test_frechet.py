@@ -147,3 +147,14 @@ def test_bad_mask_and_backend():
     for dims in (1, 3):  # the numba kernel is planar; auto takes torch for these
         with pytest.raises(ValueError, match=f"'numba' takes planar curves .* got d = {dims}"):
             frechet_distance(torch.zeros(3, 5, dims), torch.zeros(3, 5, dims), backend="numba")
+
+
+def test_concurrent_calls_from_threads_agree_with_serial_ones():
+    from concurrent.futures import ThreadPoolExecutor
+
+    g = torch.Generator().manual_seed(6)
+    cases = [(walks(g, 300, 30, 2), walks(g, 300, 30, 2)) for _ in range(6)]
+    serial = [frechet_prefix_distances(x, y) for x, y in cases]
+    with ThreadPoolExecutor(3) as pool:
+        threaded = list(pool.map(lambda pair: frechet_prefix_distances(*pair), cases))
+    assert all(torch.equal(a, b) for a, b in zip(serial, threaded))
