@@ -5,8 +5,9 @@ Frame: the scene's world frame translated so that the ego vehicle (else the foca
 observed step is the origin (``origin`` holds the offset); not rotated. HPNet is built from relative
 features only, so this changes nothing but float32 precision (the authors use raw city coordinates).
 
-Agents are the tracks seen in the history (optionally only the ``max_agents`` nearest to the focal agent at
-the last observed step; the focal agent, the ego vehicle and the scored agents are always kept).
+Agents are the tracks seen in the history (optionally only the ``max_agents`` nearest to the focal agent,
+each taken at its last valid historical step; the focal agent, the ego vehicle and the scored agents are
+always kept).
 ``agent.visible_mask`` [N, H+F] marks valid steps, ``agent.position`` [N, H+F, 2] (0 where not visible).
 
 Argoverse variant (:func:`hpnet_argoverse_transform`): ``agent.heading`` / ``agent.length`` [N, H] are the
