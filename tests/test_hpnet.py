@@ -68,13 +68,24 @@ def av1_batch(av1_scenes):
     return Batch.from_data_list([hpnet_argoverse_transform(s, AV1_OPTIONS) for s in av1_scenes])
 
 
+def rotated(scene, angle: float):
+    """The scene turned by ``angle`` (rad) about the origin (HPNet's outputs turn with it)."""
+    from dataclasses import replace
+
+    turn = np.array([[np.cos(angle), np.sin(angle)], [-np.sin(angle), np.cos(angle)]])  # row vectors
+    return replace(scene, positions=scene.positions @ turn, velocity=scene.velocity @ turn, heading=scene.heading + angle,
+                   lanes=replace(scene.lanes, points=scene.lanes.points @ turn))
+
+
 @pytest.fixture(scope="module")
 def interaction_batch(real_data):
+    """Three windows of the shared INTERACTION scenario, the second and third turned (its cars all head east)."""
     from fsn_plugin.data.interaction import InteractionReader
 
     source = real_data / "interaction-testscenario"
     scenes = InteractionReader(source, location="TestScenarioForScripts").read(source / "vehicle_tracks_000.csv").scenes
-    return Batch.from_data_list([hpnet_interaction_transform(s) for s in scenes[:3]])
+    scenes = [scenes[0], rotated(scenes[1], 0.7), rotated(scenes[2], -2.0)]
+    return Batch.from_data_list([hpnet_interaction_transform(s) for s in scenes])
 
 
 def test_transform_on_real_argoverse1(av1_scenes, av1_batch):
