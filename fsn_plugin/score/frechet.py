@@ -12,6 +12,7 @@ Two backends compute the same numbers:
 """
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import numba
@@ -21,6 +22,12 @@ from torch import Tensor
 
 from fsn_plugin.score._curves import (CurvePairs, end_steps, pair_cells, pairwise_sq_dist, prefix_steps,
                                       prepare_pairs, read_cells, skew, wavefront)
+
+# numba's OpenMP workers spin-wait between launches by default; labelling launches the kernel many times
+# per batch, and on a busy machine spinning workers lose their time slices (docs/benchmarks.md). Wait
+# passively unless the user chose a policy. numba starts its pool at the first launch, after this line;
+# torch's pool read the environment when torch was imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 BACKENDS = ("auto", "numba", "torch")
 LANES = 32  # pairs per chunk of the numba kernel: fixed-width inner loops vectorise fully
