@@ -238,6 +238,26 @@ def test_checkpoints_load_strictly(tmp_path):
 
 # ------------------------------------------------------------------ the official checkout (FSN_HPNET_REPO)
 
+def test_official_importer_rejects_what_is_no_checkout(tmp_path):
+    from fsn_hpnet.official import OfficialHPNetError, import_official
+
+    with pytest.raises(OfficialHPNetError, match="not an HPNet checkout"):
+        import_official(tmp_path, "argoverse")
+    with pytest.raises(OfficialHPNetError, match="unknown HPNet variant 'waymo'"):
+        import_official(tmp_path, "waymo")
+    (tmp_path / "HPNet-INTERACTION" / "model").mkdir(parents=True)
+    (tmp_path / "HPNet-INTERACTION" / "modules").mkdir()
+    (tmp_path / "HPNet-INTERACTION" / "model" / "HPNet.py").write_text("")
+    (tmp_path / "HPNet-INTERACTION" / "modules" / "backbone.py").write_text("")
+    with pytest.raises(OfficialHPNetError, match="an HPNet variant folder, but not HPNet-Argoverse"):
+        import_official(tmp_path / "HPNet-INTERACTION", "argoverse")
+    pytest.importorskip("lightning")
+    (tmp_path / "HPNet-INTERACTION" / "model" / "HPNet.py").write_text("import modules.backbone\nraise RuntimeError('boom')\n")
+    with pytest.raises(OfficialHPNetError, match="importing model.HPNet failed: RuntimeError\\('boom'\\)"):
+        import_official(tmp_path, "interaction")
+    assert not {"model", "modules", "modules.backbone", "model.HPNet"} & set(sys.modules)
+
+
 @pytest.fixture(scope="module")
 def official_repo():
     repo = os.environ.get("FSN_HPNET_REPO")
