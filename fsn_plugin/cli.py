@@ -52,7 +52,11 @@ def cmd_eval(args) -> None:
 
     protocol = Protocol.finished(args.run_dir, quiet=args.quiet, device=args.device)
     name = args.name or (args.data.parent.name if args.data.name == "data" else args.data.name)
-    out_dir = protocol.evaluate_split(args.data, args.map_dir, args.format or protocol.cfg["data"]["format"], name)
+    out_dir = protocol.evaluate_split(args.data, args.map_dir, args.format or protocol.cfg["data"]["format"], name,
+                                      test=args.test)
+    if args.test:
+        print(f"predictions: {out_dir / 'predictions.npz'}")
+        return
     print((out_dir / "table1.md").read_text())
     print(f"report: {out_dir}/ (table1.md, table2.md, per_agent.npz, results.json, figures)")
 
@@ -149,6 +153,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["argoverse1", "argoverse2", "interaction"], help="None: the run's")
     p.add_argument("--name", help="names the output folder eval-<name> (default: the split's folder name)")
     p.add_argument("--device", help="None: the run's")
+    p.add_argument("--test", action="store_true",
+                   help="a split without futures: write predictions (predictions.npz) instead of metrics")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_eval)
 

@@ -23,7 +23,7 @@ from fsn_plugin.horizons import parse_horizons
 DEFAULTS: dict[str, Any] = {
     "name": "run",
     "seed": 0,  # IR, IT, labels and the pre-trained APM
-    "seeds": None,  # IR+ft and every FSN variant (with its APM refit) repeat under each; default [seed]
+    "seeds": None,  # IR+ft and Table 1's FSN (with its APM refit) repeat under each; default [seed]
     "device": "cpu",
     "adapter": "example",
     "model": {},
@@ -62,7 +62,7 @@ DEFAULTS: dict[str, Any] = {
     "apm": {"epochs": 20, "lr": 1.0e-3, "hidden": None, "batch_size": 256, "refit": True},
     # warm_start: every sub-decoder of the bank starts as a copy of the trained backbone decoder
     "fsn": {"epochs": 8, "lambda_kl": 0.5, "temperature": 1.0, "route": "all", "lr": None, "warm_start": True},
-    # seeds: the seeds of the Table 2 variants other than Table 1's FSN (default: ``seeds``; a subset of it)
+    # seeds: the seeds of the Table 2 rows other than Table 1's FSN (default: ``seeds``; a subset of it)
     "ablation": {"scores": ["frechet", "fde", "ade"], "kl": [True, False], "seeds": None},
     # cv_window: the constant-velocity reference continues the mean velocity of this many last observations
     "eval": {"batch_size": 64, "miss_threshold_m": 2.0, "cv_window": 20},

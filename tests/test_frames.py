@@ -26,3 +26,15 @@ def test_a_standing_agent_gives_no_frame():
     still = np.zeros((20, 2)) + 5.0
     assert fit_frame(still, still) is None
     assert fit_frame(np.full((3, 2), np.nan), np.zeros((3, 2))) is None
+
+
+def test_points_are_matched_by_their_distance_to_an_anchor_only_where_unambiguous():
+    from fsn_plugin.protocol.frames import matched_by_distance
+
+    anchor = np.array([1.0, 1.0])
+    world = np.array([[10.0, 1.0], [1.0, 6.0], [6.0, 1.0], [2.0, 3.0], [np.nan, np.nan]])  # 9, 5, 5, sqrt 5 m
+    angle = 0.7
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    frame = (world[[3, 0, 1, 2]] - anchor) @ rotation.T  # shuffled, moved and turned: the anchor at (0, 0)
+    pairs = matched_by_distance(frame, np.zeros(2), world, anchor)
+    assert sorted(pairs) == [(0, 3), (1, 0)]  # the two points 5 m away cannot be told apart: left out

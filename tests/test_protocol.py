@@ -28,7 +28,7 @@ def tiny_config(data: Path, out: Path, name: str = "tiny", **extra) -> Path:
         "output": {"root": str(out), "plots": True, "scene_figures": 1},
     }
     for key, value in extra.items():
-        config[key].update(value)
+        config.setdefault(key, {}).update(value)
     path = out / f"{name}.yaml"
     out.mkdir(parents=True, exist_ok=True)
     path.write_text(yaml.safe_dump(config))
@@ -66,10 +66,10 @@ def test_a_run_writes_tables_metrics_plots_and_manifest(finished):
     assert manifest["versions"]["torch"] and len(manifest["config_hash"]) == 16
     stages = manifest["stages"]
     assert all(entry["status"] == "done" for entry in stages.values())
-    # IR+ft and the main score's rows (KL on and its KL-off twin) under both seeds, the other score's under seed 0
+    # IR+ft and Table 1's FSN under both seeds, the other Table 2 rows under seed 0 (ablation.seeds)
     assert {"data", "ir", "it10", "it20", "labels", "irft_s0", "irft_s1", "fsn_frechet_kl_s0", "fsn_frechet_kl_s1",
-            "fsn_nokl_s0", "fsn_nokl_s1", "fsn_fde_kl_s0", "apm_frechet_nokl_s1", "apm_fde_nokl_s0", "eval"} <= set(stages)
-    assert not {"fsn_fde_kl_s1", "apm_fde_nokl_s1", "apm_fde_kl_s1"} & set(stages)
+            "apm_frechet_kl_s1", "fsn_nokl_s0", "fsn_fde_kl_s0", "apm_fde_nokl_s0", "eval"} <= set(stages)
+    assert not {"fsn_nokl_s1", "fsn_fde_kl_s1", "apm_frechet_nokl_s1", "apm_fde_kl_s1"} & set(stages)
     assert "it30" not in stages  # IT at F is the IR training
     assert stages["data"]["records"]["train"] == {"read": 120, "kept": 120, "skipped": {}}
     table2 = (run / "table2.md").read_text()
@@ -97,7 +97,7 @@ def test_rerun_of_a_finished_run_does_nothing_and_another_config_is_refused(fini
     assert again.returncode == 0
     assert {p: p.stat().st_mtime_ns for p in run.rglob("*.pt")} == before
     other = fsn("run", run.parent / "tiny.yaml", "-o", "seed=1", "--quiet")
-    assert other.returncode == 2 and "holds a run of another config" in other.stderr
+    assert other.returncode == 2 and "holds a finished run of another config" in other.stderr
 
 
 def test_a_killed_run_resumes_to_the_same_numbers(finished, synthetic_data, tmp_path):
@@ -142,6 +142,43 @@ def test_fsn_eval_on_the_val_split_reproduces_the_runs_own_evaluation(finished, 
     own_results, new_results = (json.loads((d / "results.json").read_text()) for d in (run, out))
     assert own_results["summary"] == new_results["summary"]
     assert new_results["meta"]["split"] == "again"
+
+
+def test_fsn_eval_on_a_split_without_futures_writes_city_frame_predictions(finished, synthetic_data, tmp_path):
+    import csv
+
+    run, _ = finished
+    test = tmp_path / "test" / "data"
+    test.mkdir(parents=True)
+    last_seen = {}
+    for path in sorted((synthetic_data / "val" / "data").glob("*.csv"), key=lambda p: int(p.stem))[:6]:
+        rows = list(csv.DictReader(path.open()))
+        stamps = sorted({float(r["TIMESTAMP"]) for r in rows})[:20]  # the observed 2 s only
+        kept = [r for r in rows if float(r["TIMESTAMP"]) in stamps]
+        with (test / path.name).open("w", newline="") as out:
+            writer = csv.DictWriter(out, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(kept)
+        agent = [r for r in kept if r["OBJECT_TYPE"] == "AGENT" and float(r["TIMESTAMP"]) == stamps[-1]][0]
+        last_seen[path.stem] = (float(agent["X"]), float(agent["Y"]))
+    done = fsn("eval", run, "--data", test, "--map-dir", synthetic_data / "map_files", "--test", "--quiet")
+    assert done.returncode == 0, done.stderr
+    predictions = np.load(run / "eval-test" / "predictions.npz")
+    own = np.load(run / "per_agent.npz")
+    focal = predictions["focal"]
+    assert focal.sum() == 6 and predictions["frame_known"][focal].all()
+    for key in ("FSN/frechet_kl/s0", "FSN/frechet_kl/s1", "FSN/fde_nokl/s0"):
+        traj, chosen = predictions[f"traj/{key}"], predictions[f"chosen/{key}"]
+        assert traj.shape[0] == len(focal) and traj.shape[2:] == (30, 2)
+        assert np.allclose(predictions[f"probs/{key}"].sum(1), 1, atol=1e-5)
+        # the observed past alone decides the prediction: the same horizons as the run's own evaluation
+        same = own["sample"] < 6
+        assert (chosen == own[f"chosen/{key}"][same]).all()
+        for row in np.flatnonzero(focal):
+            first = traj[row, :, 0]  # one step ahead of the last observation, in the city frame
+            x, y = last_seen[str(predictions["scene_id"][row])]
+            assert np.linalg.norm(first - np.array([x, y]), axis=1).min() < 5.0
+            assert np.isnan(traj[row, :, chosen[row]:]).all() and np.isfinite(traj[row, :, : chosen[row]]).all()
 
 
 def test_fsn_eval_refuses_what_it_cannot_evaluate(finished, tmp_path, capsys):
@@ -215,3 +252,40 @@ def test_samples_transformed_on_the_fly_equal_those_kept_in_memory(synthetic_dat
     for i in range(6):
         a, b = kept[i][1], lazy[i][1]
         assert all(torch.equal(a[key], b[key]) if torch.is_tensor(a[key]) else a[key] == b[key] for key in a.keys())
+
+
+@pytest.mark.parametrize("source", ["it", "bank"])
+def test_top1_labels_rank_each_models_modes_by_its_own_probabilities(synthetic_data, tmp_path, source):
+    import torch
+
+    from fsn_plugin.config import load_config
+    from fsn_plugin.protocol.runner import Protocol
+    from fsn_plugin.score.scores import horizon_labels, horizon_scores
+
+    config = load_config(tiny_config(synthetic_data, tmp_path, train={"epochs": 1}, fsn={"epochs": 1},
+                                     labels={"source": source, "reduction": "top1"}),
+                         ["data.max_train=16", "data.max_val=8"])
+    protocol = Protocol(config, quiet=True)
+    protocol.stage_data()
+    ir = protocol.stage_backbone("ir", 30)
+    it = {f: ir if f == 30 else protocol.stage_backbone(f"it{f}", f) for f in (10, 20, 30)}
+    bank = protocol.stage_label_bank(ir) if source == "bank" else None
+    labels = protocol.stage_labels(protocol._label_predictions(it, ir, bank), ir.targets)
+    assert (tmp_path / "tiny" / "checkpoints" / "label_bank.pt").exists() == (source == "bank")
+    with torch.no_grad():
+        batch, _ = next(iter(protocol._batches(protocol.val)))
+        target = ir.targets(batch)
+        columns = []
+        for f in (10, 20, 30):
+            if source == "it":
+                pred = it[f].backbone_prediction(batch)
+            else:
+                latent, call = bank.fsn.backbone.encode(batch)
+                pred = bank.fsn.decode(batch, latent, call, f).prediction
+            top = pred.traj[torch.arange(len(pred.traj)), pred.probs.argmax(1)][:, None]  # the model's own top mode
+            columns.append(horizon_scores(top, target.future, [f], gt_mask=target.valid, score="fde")[:, 0])
+        expected = horizon_labels(torch.stack(columns, 1), [10, 20, 30])
+    got = torch.cat(labels["fde"]["val"])[: len(expected)]
+    assert torch.equal(got, expected)
+    full = torch.cat(labels["full_future"]["val"])[: len(expected)]
+    assert torch.equal(full, target.valid.all(1).cpu())

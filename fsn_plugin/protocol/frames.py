@@ -44,3 +44,14 @@ def fit_frame(world: np.ndarray, frame: np.ndarray) -> RigidFrame | None:
     sign = np.sign(np.linalg.det(u @ vt)) or 1.0
     rotation = (u @ np.diag([1.0, sign]) @ vt).T
     return RigidFrame(rotation, frame.mean(0) - world.mean(0) @ rotation.T)
+
+
+def matched_by_distance(frame: np.ndarray, frame_anchor: np.ndarray, world: np.ndarray, world_anchor: np.ndarray,
+                        tol_m: float = 0.01) -> list[tuple[int, int]]:
+    """Pairs (i, j) of ``frame`` [n, 2] and ``world`` [m, 2] points whose distance to their anchor agrees
+    within ``tol_m`` and singles out one point on each side (a rigid map keeps distances), NaN rows ignored."""
+    d = np.linalg.norm(frame - frame_anchor, axis=1)
+    e = np.linalg.norm(world - world_anchor, axis=1)
+    close = np.abs(d[:, None] - e[None, :]) < tol_m  # NaN compares False
+    return [(i, int(np.flatnonzero(close[i])[0])) for i in range(len(frame))
+            if close[i].sum() == 1 and close[:, np.flatnonzero(close[i])[0]].sum() == 1]

@@ -11,9 +11,9 @@
     apm_<variant>_s<seed> the variant's APM, refit on its final frozen encoder (``apm.refit``)
     eval              per-agent errors of every model on the val split (per_agent.npz), Table 1, Table 2
 
-Seeds: IR, IT, the labels and the pre-trained APMs train once (``seed``). IR+ft and the main score's FSN
-rows (Table 1's FSN and its KL-off twin) repeat under each of ``seeds``; the other scores' rows under
-``ablation.seeds``. Under one seed IR+ft and every FSN model see the train split in the same order.
+Seeds: IR, IT, the labels and the pre-trained APMs train once (``seed``). IR+ft and Table 1's FSN (the
+main score with KL) repeat under each of ``seeds``; the other Table 2 rows under ``ablation.seeds``.
+Under one seed IR+ft and every FSN model see the train split in the same order.
 
 Each stage records its status in ``manifest.json``; a rerun of the same command skips finished stages
 and resumes an interrupted training from its last epoch checkpoint, so it ends with the same numbers.
@@ -21,6 +21,7 @@ and resumes an interrupted training from its last epoch checkpoint, so it ends w
 from __future__ import annotations
 
 import copy
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -37,8 +38,8 @@ from fsn_plugin.io import atomic_torch_save, atomic_write_json, load_checkpoint
 from fsn_plugin.nn import APMHead
 from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager, get_score
 from fsn_plugin.progress import progress_bar
-from fsn_plugin.protocol.evaluate import Evaluated, evaluate, write_columns
-from fsn_plugin.protocol.frames import fit_frame
+from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, write_columns
+from fsn_plugin.protocol.frames import RigidFrame, fit_frame, matched_by_distance
 from fsn_plugin.protocol.manifest import Manifest
 from fsn_plugin.protocol.training import fit, load_trained, stage_seed
 from fsn_plugin.backbone import BackboneView
@@ -402,10 +403,10 @@ class Protocol:
 
     # ------------------------------------------------------------------ the models of the protocol
 
-    def variant_seeds(self, score: str) -> list[int]:
-        """The seeds a Table 2 row repeats under: ``seeds`` for the main score's rows (Table 1's FSN and its
-        KL-off twin), ``ablation.seeds`` for the other scores'."""
-        return self.seeds if score == self.cfg["labels"]["score"] else self.ablation_seeds
+    def variant_seeds(self, score: str, kl: bool) -> list[int]:
+        """The seeds a Table 2 row repeats under: ``seeds`` for Table 1's FSN (the main score with KL),
+        ``ablation.seeds`` for the other rows."""
+        return self.seeds if (score, kl) == (self.cfg["labels"]["score"], True) else self.ablation_seeds
 
     def build(self) -> dict:
         """Train (or load) every model: ``ir``, ``it`` {f: view}, ``irft`` {seed: view}, ``variants`` {variant:
@@ -436,7 +437,7 @@ class Protocol:
             shares = not kl and self.cfg["fsn"]["route"] == "all"
             base = "fsn_nokl" if shares else f"fsn_{variant}"
             entry = variants[variant] = {"score": score, "kl": kl, "fsn": {}, "apm": {}}
-            for seed in self.variant_seeds(score):
+            for seed in self.variant_seeds(score, kl):
                 if (base, seed) not in trained:
                     trained[base, seed] = self.stage_fsn(f"{base}_s{seed}", seed, ir, pretrained[score],
                                                          labels[score]["train"],
@@ -495,9 +496,10 @@ class Protocol:
     def _meta(self, models: dict, split: str) -> dict:
         main = variant_name(self.cfg["labels"]["score"], True)
         window = self.cfg["eval"]["cv_window"]
-        table1 = [["IT", "IT"], ["IR", "IR"], ["IR+ft", "IR+ft"], ["FSN", f"FSN/{main}"],
-                  [f"CV (mean velocity, last {window} observations)", "CV"]]
         it = sorted(models["it"])
+        table1 = [["IT", "IT"]] if it != [self.F] else []  # IT at F alone is the IR model: no row of its own
+        table1 += [["IR", "IR"], ["IR+ft", "IR+ft"], ["FSN", f"FSN/{main}"],
+                   [f"CV (mean velocity, last {window} observations)", "CV"]]
         return {"adapter": self.cfg["adapter"], "split": split, "table1": table1, "control": "IR+ft",
                 "control_label": "IR+ft", "main": main,
                 "variants": {v: {"score": e["score"], "kl": e["kl"], "model": f"FSN/{v}", "seeds": sorted(e["fsn"])}
@@ -524,56 +526,79 @@ class Protocol:
         return collect
 
     @staticmethod
-    def _lanes(scene, target, rows, reach_m: float = 80.0) -> list | None:
-        """The scene's lanes within ``reach_m`` of its focal agent, in the prediction frame (None if the
-        frame cannot be recovered: no history, not one focal agent, or a focal agent that stood still)."""
-        focal_rows = torch.nonzero(target.eval_mask[rows]).squeeze(1)
-        if target.history is None or len(focal_rows) != 1 or int(scene.focal.sum()) != 1:
+    def _scene_frame(scene, target, rows: torch.Tensor) -> RigidFrame | None:
+        """The map from ``scene``'s city frame to the prediction frame of its batch ``rows``: fitted on the focal
+        agent's history and on the other agents' last observed positions, each matched to a scene track by
+        its distance to the focal agent (None: no history in the targets, not one focal agent, or points
+        that span too little to fix a rotation)."""
+        focal = torch.nonzero(target.eval_mask[rows]).squeeze(1)
+        if target.history is None or len(focal) != 1 or int(scene.focal.sum()) != 1:
             return None
-        history = target.history[rows[focal_rows[0]]].cpu().double().numpy()
-        history[~target.history_valid[rows[focal_rows[0]]].cpu().numpy()] = float("nan")
-        world = scene.positions[int(scene.focal.argmax()), : scene.num_observed][-len(history):]
-        frame = fit_frame(world, history[-len(world):])
+        history = target.history[rows].cpu().double().numpy()  # [n, H, 2]
+        history[~target.history_valid[rows].cpu().numpy()] = float("nan")
+        now, f = scene.num_observed - 1, int(scene.focal.argmax())
+        world = scene.positions[:, : scene.num_observed][:, -history.shape[1]:]  # [m, H, 2]
+        mine, theirs = history[int(focal[0])], world[f]
+        pairs = matched_by_distance(history[:, -1], mine[-1], scene.positions[:, now], scene.positions[f, now])
+        frame_points = np.concatenate([mine, history[[i for i, _ in pairs], -1]])
+        world_points = np.concatenate([theirs, scene.positions[[j for _, j in pairs], now]])
+        return fit_frame(world_points, frame_points)
+
+    def _lanes(self, scene, target, rows, reach_m: float = 80.0) -> list | None:
+        """The scene's lanes within ``reach_m`` of its focal agent, in the prediction frame (None if the
+        frame cannot be recovered)."""
+        frame = self._scene_frame(scene, target, rows)
         if frame is None:
             return None
+        world = scene.positions[int(scene.focal.argmax()), : scene.num_observed]
         centre = frame.to_frame(world[np.isfinite(world).all(1)][-1])
         lanes = [frame.to_frame(scene.lanes.centerline(k)) for k in range(len(scene.lanes))]
         return [lane.tolist() for lane in lanes if np.linalg.norm(lane - centre, axis=1).min() < reach_m]
 
-    def _evaluate_into(self, models: dict, samples: SampleSet, labels: dict[str, Labels], out_dir: Path,
-                       split: str) -> None:
-        """Evaluate every model on ``samples``; write ``per_agent.npz`` and ``results.json`` into ``out_dir``."""
-        from fsn_plugin.protocol.summary import summarize
-
-        meta = self._meta(models, split)
-        main_seed = models["variants"][meta["main"]]["fsn"]
+    def _evaluate_into(self, models: dict, samples: SampleSet, labels: dict[str, Labels], out_dir: Path) -> None:
+        """Evaluate every model on ``samples``: ``per_agent.npz`` and the scene figures (``figures.json``)."""
+        main = variant_name(self.cfg["labels"]["score"], True)
         figures: list = []
-        collect = self._figure_collector(samples, f"FSN/{meta['main']}/s{min(main_seed)}", figures)
+        collect = self._figure_collector(samples, f"FSN/{main}/s{min(models['variants'][main]['fsn'])}", figures)
         columns = evaluate(self._evaluated(models), self._batches(samples), models["ir"].targets, self.eval_horizons,
                            {s: labels[s] for s in self._scores()}, collect)
         write_columns(out_dir / "per_agent.npz", columns)
+        atomic_write_json(out_dir / "figures.json", figures)
+
+    def _report(self, models: dict, out_dir: Path, split: str, name: str, manifest: Manifest | None) -> dict:
+        """``results.json`` and the tables and figures from ``per_agent.npz`` (recomputed on every call, so
+        the tables always follow the per-agent file)."""
+        from fsn_plugin.protocol import report
+        from fsn_plugin.protocol.summary import summarize
+
+        meta = self._meta(models, split)
         histogram = self.manifest.data["stages"]["labels"]["histogram"]
-        results = {"meta": meta, "summary": summarize(columns, meta), "figures": figures,
+        figures = out_dir / "figures.json"
+        if not figures.exists():  # an earlier version kept them in results.json
+            figures = out_dir / "results.json"
+        figures = json.loads(figures.read_text())
+        results = {"meta": meta, "summary": summarize(read_columns(out_dir / "per_agent.npz"), meta),
+                   "figures": figures["figures"] if isinstance(figures, dict) else figures,
                    "labels_train": {s: histogram[f"{s}/train"] for s in self._scores()}}
         atomic_write_json(out_dir / "results.json", results)
+        results = report.load_results(out_dir / "results.json")
+        report.write_all(results, name, out_dir, self.cfg["output"]["plots"], manifest, log=self.log)
+        return results
 
     def run(self) -> dict:
         """Run (or finish) every stage; return the results also written to ``results.json``."""
-        from fsn_plugin.protocol import report
-
         self.stage_data()
         models = self.build()
         val_labels = {key: value["val"] for key, value in models["labels"].items()}
-        self._stage("eval", lambda: self._evaluate_into(models, self.val, val_labels, self.run_dir, "val"))
-        results = report.load_results(self.run_dir / "results.json")
-        report.write_all(results, self.cfg["name"], self.run_dir, self.cfg["output"]["plots"], self.manifest,
-                         log=self.log)
-        return results
+        self._stage("eval", lambda: self._evaluate_into(models, self.val, val_labels, self.run_dir))
+        return self._report(models, self.run_dir, "val", self.cfg["name"], self.manifest)
 
-    def evaluate_split(self, data: Path, map_dir: Path, data_format: str, name: str) -> Path:
-        """``fsn eval``: every model of this finished run on another split, into ``<run>/eval-<name>/``."""
-        from fsn_plugin.protocol import report
+    def evaluate_split(self, data: Path, map_dir: Path, data_format: str, name: str, test: bool = False) -> Path:
+        """``fsn eval``: every model of this finished run on another split, into ``<run>/eval-<name>/``.
 
+        With ``test`` (a split without futures) no metric can be computed: it writes every FSN model's
+        adaptive predictions in the city frame instead (:meth:`_write_predictions`).
+        """
         unfinished = [stage for stage, entry in self.manifest.data["stages"].items() if entry.get("status") != "done"]
         if unfinished or not self.manifest.done("eval"):
             raise ConfigError(f"{self.run_dir}: the run is not finished (stage {(unfinished or ['eval'])[0]}); "
@@ -582,14 +607,59 @@ class Protocol:
             if not Path(path).is_dir():
                 raise ConfigError(f"fsn eval: {label} {path} is not a directory")
         out_dir = self.run_dir / f"eval-{name}"
-        reader = make_reader(data_format, map_dir=str(map_dir), radius_m=self.cfg["data"]["radius_m"])
+        options = {"with_future": False} if test and data_format == "argoverse1" else {}
+        reader = make_reader(data_format, map_dir=str(map_dir), radius_m=self.cfg["data"]["radius_m"], **options)
         summary = prepare(reader, reader.files(str(data)), out_dir / "cache", workers=self.cfg["data"]["workers"],
                           lenient=self.cfg["data"]["lenient"], progress=not self.quiet, log=self.log)
         self.log(f"{name}: read {summary.read}, kept {summary.kept}, skipped {dict(summary.skipped)}")
         samples = self._samples(out_dir / "cache")
         models = self.build()
+        if test:
+            self._write_predictions(models, samples, out_dir / "predictions.npz")
+            return out_dir
         per_score, full = self._label_split(samples, models["label_predictions"], models["ir"].targets)
-        self._evaluate_into(models, samples, per_score | {"full_future": full}, out_dir, name)
-        report.write_all(report.load_results(out_dir / "results.json"), f"{self.cfg['name']}, {name}", out_dir,
-                         self.cfg["output"]["plots"], log=self.log)
+        self._evaluate_into(models, samples, per_score | {"full_future": full}, out_dir)
+        self._report(models, out_dir, name, f"{self.cfg['name']}, {name}", None)
         return out_dir
+
+    @torch.no_grad()
+    def _write_predictions(self, models: dict, samples: SampleSet, path: Path) -> None:
+        """``predictions.npz``: each FSN model's adaptive prediction of every agent, in the city frame.
+
+        Columns (one row per agent, in split order): ``sample``, ``agent``, ``focal``, ``scene_id`` (str),
+        ``frame_known`` (False where the scene's frame could not be recovered: its trajectories are NaN),
+        and per model ``FSN/<variant>/s<seed>``: ``traj/<model>`` [agents, K, F, 2] city-frame positions (m;
+        NaN after the chosen horizon), ``probs/<model>`` [agents, K], ``chosen/<model>`` [agents] (steps).
+        """
+        parts: dict[str, list] = {}
+        keep = lambda name, value: parts.setdefault(name, []).append(value)  # noqa: E731
+        unknown = 0
+        for batch, index in self._batches(samples):
+            target = models["ir"].targets(batch)
+            sizes = torch.bincount(target.scene.cpu(), minlength=len(index)).tolist()
+            frames = []
+            for n, i in enumerate(index):
+                scene = samples.scenes[i]
+                frame = self._scene_frame(scene, target, torch.nonzero(target.scene == n).squeeze(1))
+                unknown += frame is None
+                frames += [frame] * sizes[n]
+                keep("scene_id", np.array([scene.scene_id] * sizes[n]))
+            keep("sample", np.repeat(np.asarray(index), sizes))
+            keep("agent", np.concatenate([np.arange(k) for k in sizes]))
+            keep("focal", target.eval_mask.cpu().numpy())
+            keep("frame_known", np.array([f is not None for f in frames]))
+            for variant, entry in models["variants"].items():
+                for seed, fsn in entry["fsn"].items():
+                    latent, call = fsn.backbone.encode(batch)
+                    chosen = entry["apm"][seed].predict(latent)
+                    pred = fsn.decode(batch, latent, call, chosen).prediction
+                    traj = pred.traj[:, :, : self.F].cpu().double().numpy()
+                    world = np.stack([f.to_world(t) if f is not None else np.full_like(t, np.nan)
+                                      for f, t in zip(frames, traj)])
+                    key = f"FSN/{variant}/s{seed}"
+                    keep(f"traj/{key}", world.astype(np.float32))
+                    keep(f"probs/{key}", pred.probs.cpu().numpy())
+                    keep(f"chosen/{key}", chosen.cpu().numpy())
+        write_columns(path, {name: np.concatenate(values) for name, values in parts.items()})
+        self.log(f"predictions of {len(samples)} scenes written to {path}"
+                 + (f"; {unknown} scenes without a recoverable frame (NaN trajectories)" if unknown else ""))

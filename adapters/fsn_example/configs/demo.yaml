@@ -1,7 +1,10 @@
 # The demo: the whole protocol with the example backbone on generated scenes, sized for a 2-core CPU.
 # `fsn demo` writes the scenes to runs/demo-data first (FSN_DEMO_DATA moves them).
+# Seeds: IR and the IT models train once (seed 0); IR+ft (the control) and FSN (Fréchet score with KL)
+# repeat under seeds 0, 1, 2; the other Table 2 rows (KL off, FDE and ADE scores) under seed 0 only.
 name: demo
 seed: 0
+seeds: [0, 1, 2]
 device: cpu
 adapter: example
 model: {dim: 64, heads: 4}
@@ -20,4 +23,4 @@ train: {epochs: 12, batch_size: 32, lr: 2.0e-3}
 labels: {source: it, score: frechet, reduction: min}
 apm: {epochs: 15}
 fsn: {epochs: 8, lambda_kl: 0.5, route: all}
-ablation: {scores: [frechet, fde, ade], kl: [true, false]}
+ablation: {scores: [frechet, fde, ade], kl: [true, false], seeds: [0]}

@@ -1,15 +1,18 @@
-# HiVT-64 on the shared Argoverse 1 sample (1,000 train / 200 val sequences, centerline maps), sized to
-# finish within 60 minutes on a 2-core CPU. Against the full-scale config (hivt_av1.yaml): a 30 m local
-# radius instead of 50 (a third fewer agent-agent and lane-agent edges per step), batches of 8 at lr 2e-3
-# for 10 epochs (more optimiser steps on a small set), IT trained at 10 and 20 steps only (IT at 5 is IT-10
-# cut to 5, IT at 15 is IT-20 cut, IT at 25 and 30 is the IR model; results.json records which model
-# serves each column), FSN fine-tuned 4 epochs from the IR model at lr 5e-4.
-# Seeds: IR, IT, the labels and the pre-trained APM train once (seed 0; together ~26 of the run's minutes).
-# IR+ft (the control: IR fine-tuned 4 epochs at lr 5e-4 in FSN's data order, HiVT's own loss), FSN with
-# KL and its KL-off twin repeat under seeds 0, 1 and 2 (3 x 3 x ~3.5 min), so each FSN row carries a
-# paired interval over agents and seeds. The score ablation (FDE, ADE scores) is left to the demo here: at
-# one seed its rows cannot be told apart (the previous run put them within 0.1 m); add them back with
-# -o "ablation.scores=[frechet,fde,ade]" (about 8 more minutes at ablation.seeds [0]).
+# HiVT-64 on a subset of the shared Argoverse 1 sample (400 of its 1,000 train sequences, all 200 val
+# sequences, centerline maps), sized to finish within 90 minutes on the project's 2-core CPU machine while
+# other jobs share it (load 7-8 on 2 cores on 2026-12-14; one HiVT training step of 8 sequences then takes
+# ~0.8 CPU-s and ~2.5 s of wall time with one torch thread: run it with OMP_NUM_THREADS=1 on a busy
+# machine, where two threads spin-wait and run 3-4x slower). Against the full-scale config (hivt_av1.yaml):
+# a 30 m local radius instead of 50, batches of 8 at lr 2e-3 for 8 epochs (more optimiser steps on a small
+# set), no IT models (Table 1 has no IT row; the labels come from the IR model cut to each horizon:
+# labels.source ir), FSN fine-tuned 2 epochs from the IR model at lr 5e-4.
+# Seeds: IR, the labels and the pre-trained APM train once (seed 0). IR+ft (the control: IR fine-tuned
+# 2 epochs at lr 5e-4 in FSN's data order with HiVT's own loss) and FSN (Fréchet score, KL) repeat under
+# seeds 0, 1 and 2, so Table 1's FSN row carries a paired interval over agents and seeds; the KL-off row
+# trains under seed 0 only (ablation.seeds). The score ablation (FDE, ADE) is left to the demo here; add it
+# with -o "ablation.scores=[frechet,fde,ade]". On an idle machine, -o data.max_train=null -o train.epochs=10
+# -o "horizons.it=[10,20,30]" -o labels.source=it -o fsn.epochs=4 gives the previous sizing with IT models
+# (about 60 minutes with 3 seeds).
 name: hivt_av1_cpu
 seed: 0
 seeds: [0, 1, 2]
@@ -22,15 +25,16 @@ data:
   val: ${FSN_SHARED_DATA:-../shared/data}/argoverse1/forecasting/val/data
   map_dir: ${FSN_SHARED_DATA:-../shared/data}/argoverse1/map_centerlines
   radius_m: 30.0
+  max_train: 400
 horizons:
   future: 30
   table: [5, 10, 15, 20, 25, 30]
-  it: [10, 20, 30]
+  it: [30]
   labels: [5, 10, 15, 20, 25, 30]
   bank: [5, 10, 15, 20, 25, 30]
-train: {epochs: 10, batch_size: 8, lr: 2.0e-3, weight_decay: 1.0e-4}
-labels: {source: it, score: frechet, reduction: min}
+train: {epochs: 8, batch_size: 8, lr: 2.0e-3, weight_decay: 1.0e-4}
+labels: {source: ir, score: frechet, reduction: min}
 apm: {epochs: 30, lr: 1.0e-3}
-fsn: {epochs: 4, lambda_kl: 0.5, route: all, lr: 5.0e-4}
-ablation: {scores: [frechet], kl: [true, false]}
+fsn: {epochs: 2, lambda_kl: 0.5, route: all, lr: 5.0e-4}
+ablation: {scores: [frechet], kl: [true, false], seeds: [0]}
 eval: {batch_size: 32}
