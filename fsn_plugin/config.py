@@ -75,7 +75,7 @@ CHOICES = {
     "fsn.route": ("all", "label", "apm"),
     "data.format": ("argoverse1", "argoverse2", "interaction"),
 }
-PRESENTATION = ("output.plots", "output.scene_figures", "data.workers", "train.num_workers")
+PRESENTATION = ("output.root", "output.plots", "output.scene_figures", "data.workers", "train.num_workers")
 
 
 class ConfigError(ValueError):
