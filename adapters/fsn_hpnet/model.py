@@ -6,7 +6,7 @@ HPNet, ``HPNet-Argoverse`` and ``HPNet-INTERACTION``), so an official checkpoint
 and, on the same input, gives the same outputs. It differs from that code only in how it computes:
 
 - attention projects queries, keys and values once per node, not once per edge;
-- edges are built per scene from index pairs (no dense [lanes, agents x steps x modes] masks);
+- edges are built from index pairs of the same scene (no dense [lanes, agents x steps x modes] masks);
 - in the proposal stage every mode of an (agent, step) sits at the same place with the same heading, so
   the edges and edge embeddings of the t2m, l2m, m2m_a and m2m_h attentions are built once per (agent,
   step) and shared by the K modes (the attention itself still runs per mode);
