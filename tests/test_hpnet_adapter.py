@@ -1,0 +1,94 @@
+"""The HPNet adapter (contract v2) on real Argoverse 1 and INTERACTION data: check_adapter, FSN's rows from
+the proposal stage, the baselines from the model's refined output, and training through forward."""
+import pytest
+import torch
+from torch_geometric.data import Batch
+
+from fsn_hpnet.model import HPNet, to_global
+from fsn_plugin.plugins import AdapterManager
+from fsn_plugin.retrofit import retrofit
+from fsn_plugin.testing import check_adapter
+
+SMALL = {"hidden_dim": 16, "num_heads": 2}
+HORIZONS = (10, 20, 30)
+
+
+@pytest.fixture(scope="module")
+def manager():
+    return AdapterManager("hpnet")
+
+
+def samples(manager, scenes, variant):
+    options = {**manager.hook.fsn_model_options(), "variant": variant, "max_agents": 6}
+    if variant == "interaction":
+        options["num_historical_steps"] = 10
+    return Batch.from_data_list([manager.hook.fsn_transform(scene=s, options=options) for s in scenes])
+
+
+@pytest.fixture(scope="module")
+def av1(real_data, manager):
+    from fsn_plugin.data.argoverse1 import Argoverse1Reader
+
+    reader = Argoverse1Reader(real_data / "argoverse1" / "map_centerlines")
+    scenes = [reader.read_scene(f) for f in reader.files(real_data / "argoverse1" / "forecasting" / "train" / "data")[:2]]
+    return samples(manager, scenes, "argoverse")
+
+
+@pytest.fixture(scope="module")
+def interaction(real_data, manager):
+    from fsn_plugin.data.interaction import InteractionReader
+
+    source = real_data / "interaction-testscenario"
+    scenes = InteractionReader(source, location="TestScenarioForScripts").read(source / "vehicle_tracks_000.csv").scenes
+    return samples(manager, scenes[:2], "interaction")
+
+
+def model(variant):
+    torch.manual_seed(0)
+    return HPNet(variant, **SMALL).eval()
+
+
+@pytest.mark.parametrize("variant", ["argoverse", "interaction"])
+def test_the_hpnet_adapter_passes_check_adapter(variant, av1, interaction):
+    check_adapter("hpnet", model(variant), av1 if variant == "argoverse" else interaction)
+
+
+def test_fsn_rows_come_from_the_proposal_stage_and_baselines_from_the_refined_output(av1):
+    net = model("argoverse")
+    fsn = retrofit(net, "hpnet", HORIZONS).eval()
+    fsn.fsn.warm_start_bank()
+    with torch.no_grad():
+        propose, refined, prob = net(av1)
+        baseline = fsn.fsn.backbone.backbone_prediction(av1)
+        fixed = {h: fsn(av1, horizon=h).prediction for h in HORIZONS}
+    torch.testing.assert_close(baseline.traj, refined[:, -1])
+    torch.testing.assert_close(baseline.probs, prob[:, -1])
+    for h in HORIZONS:  # the warm-started head for h reproduces the last step's proposal over h steps
+        torch.testing.assert_close(fixed[h].traj[:, :, :h], propose[:, -1, :, :h], atol=1e-4, rtol=1e-4)
+        assert torch.isnan(fixed[h].traj[:, :, h:]).all()
+        torch.testing.assert_close(fixed[h].probs, torch.full_like(fixed[h].probs, 1 / 6))
+    latent, _ = fsn.fsn.backbone.encode(av1)
+    assert latent.shape == (av1["agent"].num_nodes, 16)
+
+
+def test_targets_mark_each_scenes_focal_agent(av1, manager):
+    target = manager.hook.fsn_targets(model=model("argoverse"), batch=av1)
+    agent = av1["agent"]
+    assert int(target.eval_mask.sum()) == 2
+    first = int(agent["ptr"][1])
+    assert bool(target.eval_mask[int(agent["agent_index"][0])]) and bool(target.eval_mask[first + int(agent["agent_index"][1])])
+    torch.testing.assert_close(target.future, agent["position"][:, 20:])
+
+
+def test_training_through_forward_with_hpnets_losses(av1):
+    net = model("argoverse")  # eval mode: no dropout, so two forwards agree
+    fsn = retrofit(net, "hpnet", HORIZONS)
+    own = fsn.fsn.backbone.training_loss(av1, 30)
+    assert torch.isfinite(own["total"]) and own["cls"] > 0  # propose + refine Huber, probability cross-entropy
+    torch.testing.assert_close(own["total"], net.loss(av1)["total"])
+    labels = torch.tensor(HORIZONS)[torch.arange(av1["agent"].num_nodes) % 3]
+    terms = fsn.prepare_training()(av1, labels=labels, mode="loss", route="all", lambda_kl=0.5)
+    terms["total"].backward()
+    assert terms["kl"] > 0 and terms["cls"] == 0  # the proposal stage has no mode scores
+    assert all(d.mlp[3].weight.grad is not None for d in fsn.fsn.bank.decoders.values())
+    assert net.Backbone.traj_propose.mlp[3].weight.grad is None  # replaced by the bank
