@@ -36,6 +36,8 @@ import threading
 import types
 from pathlib import Path
 
+from fsn_plugin.checkout import lightning_alias
+
 TOP_LEVEL = ("models", "utils", "losses", "metrics", "datasets")
 _PRIVATE = "fsn_hivt_official"
 _MAP_API = "argoverse.map_representation.map_api"
@@ -45,20 +47,6 @@ _LOCK = threading.Lock()  # one checkout at a time moves the public module names
 
 class OfficialHiVTError(ImportError):
     """The path is no HiVT checkout, or it cannot be imported; the message says which."""
-
-
-def _lightning_alias() -> dict[str, types.ModuleType]:
-    """``pytorch_lightning`` for the import, from ``lightning.pytorch`` if needed; returns what it added."""
-    try:
-        importlib.import_module("pytorch_lightning")
-        return {}
-    except ImportError:
-        pass
-    try:
-        pytorch = importlib.import_module("lightning.pytorch")
-    except ImportError:
-        raise OfficialHiVTError("the official HiVT needs Lightning: pip install 'fsn-plugin[lightning]'") from None
-    return {"pytorch_lightning": pytorch}
 
 
 def _argoverse_placeholder() -> dict[str, types.ModuleType]:
@@ -211,7 +199,7 @@ def _import(repo: Path) -> types.SimpleNamespace:
     saved = {name: module for name, module in list(sys.modules.items()) if name.split(".")[0] in TOP_LEVEL}
     for name in saved:
         del sys.modules[name]
-    added = {**_lightning_alias(), **_argoverse_placeholder()}
+    added = {**lightning_alias(OfficialHiVTError, "HiVT"), **_argoverse_placeholder()}
     sys.modules.update(added)
     sys.path.insert(0, str(repo))
     try:

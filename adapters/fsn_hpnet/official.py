@@ -30,6 +30,8 @@ import sys
 import types
 from pathlib import Path
 
+from fsn_plugin.checkout import lightning_alias
+
 VARIANTS = {"argoverse": "HPNet-Argoverse", "interaction": "HPNet-INTERACTION"}
 TOP_LEVEL = ("datamodules", "datasets", "layers", "losses", "metrics", "model", "modules", "transforms",
              "utils", "visualization")
@@ -95,20 +97,6 @@ def _stubs() -> dict[str, types.ModuleType]:
     return stubs
 
 
-def _lightning_alias() -> dict[str, types.ModuleType]:
-    """``pytorch_lightning`` for the import, from ``lightning.pytorch`` if needed; returns what it added."""
-    try:
-        importlib.import_module("pytorch_lightning")
-        return {}
-    except ImportError:
-        pass
-    try:
-        pytorch = importlib.import_module("lightning.pytorch")
-    except ImportError:
-        raise OfficialHPNetError("the official HPNet needs Lightning: pip install 'fsn-plugin[lightning]'") from None
-    return {"pytorch_lightning": pytorch}
-
-
 def _contiguous_dense_to_sparse(module: types.ModuleType) -> None:
     original = module.dense_to_sparse
     if getattr(original, "_fsn_fixed", False):
@@ -142,7 +130,7 @@ def import_official(repo: str | Path, variant: str = "argoverse") -> types.Simpl
     saved = {name: module for name, module in sys.modules.items() if _is_ours(name, stubs)}
     for name in saved:
         del sys.modules[name]
-    added = {**_lightning_alias(), **stubs}
+    added = {**lightning_alias(OfficialHPNetError, "HPNet"), **stubs}
     sys.modules.update(added)
     finders = [stub._fsn_finder for stub in stubs.values()]
     sys.meta_path[:0] = finders
