@@ -128,8 +128,9 @@ def labels_markdown(results: dict) -> str:
                                                                           results["summary"]["labels"])):
         for score, parts in by_score.items():
             for part, histogram in parts.items():
+                order = sorted(histogram, key=lambda k: (k == "none", int(k) if k.isdigit() else 0))
                 lines.append(f"- {split}, {score}, {part.replace('_', ' ')}: " +
-                             ", ".join(f"{k}: {v}" for k, v in histogram.items()))
+                             ", ".join(f"{k}: {histogram[k]}" for k in order))
     return "\n".join(lines)
 
 

@@ -1,8 +1,9 @@
 # HiVT-64 on a subset of the shared Argoverse 1 sample (400 of its 1,000 train sequences, all 200 val
 # sequences, centerline maps), sized to finish within 90 minutes on the project's 2-core CPU machine while
-# other jobs share it (load 7-8 on 2 cores on 2026-12-14; one HiVT training step of 8 sequences then takes
-# ~0.8 CPU-s and ~2.5 s of wall time with one torch thread: run it with OMP_NUM_THREADS=1 on a busy
-# machine, where two threads spin-wait and run 3-4x slower). Against the full-scale config (hivt_av1.yaml):
+# other jobs share it (load 5-9 on 2 cores on 2026-12-14): run it with OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1
+# on a busy machine, where two torch or numba threads spin-wait for each other and run 3-10x slower (the
+# labels stage took 19 minutes with numba's two threads; an FSN epoch 47 s with one, several minutes with
+# two). Against the full-scale config (hivt_av1.yaml):
 # a 30 m local radius instead of 50, batches of 8 at lr 2e-3 for 8 epochs (more optimiser steps on a small
 # set), no IT models (Table 1 has no IT row; the labels come from the IR model cut to each horizon:
 # labels.source ir), FSN fine-tuned 2 epochs from the IR model at lr 5e-4.
