@@ -289,3 +289,18 @@ def test_top1_labels_rank_each_models_modes_by_its_own_probabilities(synthetic_d
     assert torch.equal(got, expected)
     full = torch.cat(labels["full_future"]["val"])[: len(expected)]
     assert torch.equal(full, target.valid.all(1).cpu())
+
+
+def test_the_apm_learns_from_full_future_agents_only_unless_told_otherwise():
+    from types import SimpleNamespace
+
+    import torch
+
+    from fsn_plugin.protocol.runner import Protocol
+
+    labels = [torch.tensor([5, 10, -1]), torch.tensor([30, 15])]
+    full = [torch.tensor([True, False, False]), torch.tensor([True, False])]
+    only_full = SimpleNamespace(cfg={"labels": {"full_future_only": True}})
+    every = SimpleNamespace(cfg={"labels": {"full_future_only": False}})
+    assert [t.tolist() for t in Protocol._apm_labels(only_full, labels, full)] == [[5, -1, -1], [30, -1]]
+    assert [t.tolist() for t in Protocol._apm_labels(every, labels, full)] == [[5, 10, -1], [30, 15]]
