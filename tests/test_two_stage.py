@@ -1,5 +1,7 @@
 """Contract v2 on a two-stage model shaped like HPNet (adapters/fsn_example/two_stage.py): tokens reduced to
 the latent, a decoder that attends across agents, probabilities, a post-processed output, its own warm start."""
+import dataclasses
+
 import pytest
 import torch
 
@@ -7,7 +9,6 @@ from fsn_example.two_stage import TwoStageAdapter, TwoStageNet
 from fsn_plugin.hookspecs import hookimpl
 from fsn_plugin.retrofit import retrofit
 from fsn_plugin.testing import AdapterCheckError, check_adapter
-from fsn_plugin.types import AdapterSpec
 
 HORIZONS = (10, 20, 30)
 
@@ -26,9 +27,7 @@ def test_a_cross_agent_decoder_declared_separable_is_caught(model, example_batch
     class Separable(TwoStageAdapter):
         @hookimpl
         def fsn_spec(self, model):
-            return AdapterSpec(latent_path="tokens", decoder_path="propose", feature_path="hidden",
-                               latent_dim=model.dim, future_steps=model.horizon, num_modes=model.num_modes,
-                               mode_scores="probs")
+            return dataclasses.replace(TwoStageAdapter.fsn_spec(self, model), agent_separable=True)
 
     with pytest.raises(AdapterCheckError, match="fsn_select_agents: the decoder on a selection"):
         check_adapter(Separable(), model, example_batch)
@@ -81,9 +80,7 @@ def test_mode_scores_must_match_what_the_prediction_holds(model, example_batch):
     class Undeclared(TwoStageAdapter):
         @hookimpl
         def fsn_spec(self, model):
-            return AdapterSpec(latent_path="tokens", decoder_path="propose", feature_path="hidden",
-                               latent_dim=model.dim, future_steps=model.horizon, num_modes=model.num_modes,
-                               agent_separable=False)
+            return dataclasses.replace(TwoStageAdapter.fsn_spec(self, model), mode_scores="logits")
 
     with pytest.raises(AdapterCheckError, match="fsn_prediction: Prediction\\(scores='probs'\\) but the spec declares"):
         check_adapter(Undeclared(), model, example_batch)
