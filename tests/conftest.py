@@ -23,6 +23,14 @@ def real_data() -> Path:
     return root
 
 
+def read_av1(root: Path, split: str, count: int) -> list:
+    """The first ``count`` real Argoverse 1 scenes of ``split`` (``train`` or ``val``) under ``root``."""
+    from fsn_plugin.data.argoverse1 import Argoverse1Reader
+
+    reader = Argoverse1Reader(root / "argoverse1" / "map_centerlines")
+    return [reader.read_scene(f) for f in reader.files(root / "argoverse1" / "forecasting" / split / "data")[:count]]
+
+
 @pytest.fixture(scope="session")
 def synthetic_data(tmp_path_factory) -> Path:
     """A small generated dataset (120 train, 40 val scenes) in the Argoverse 1 layout."""

@@ -21,14 +21,14 @@ from fsn_plugin.data.maps import city_index
 from fsn_plugin.plugins import AdapterManager
 from fsn_plugin.retrofit import retrofit
 from fsn_plugin.testing import check_adapter
+from conftest import read_av1
 
 SPEC = Path(__file__).resolve().parents[2] / "shared" / "design" / "hivt64_state_dict.txt"
 
 
 @pytest.fixture(scope="module")
 def av1_scenes(real_data):
-    reader = Argoverse1Reader(real_data / "argoverse1" / "map_centerlines")
-    return [reader.read_scene(f) for f in reader.files(real_data / "argoverse1" / "forecasting" / "val" / "data")[:4]]
+    return read_av1(real_data, "val", 4)
 
 
 @pytest.fixture(scope="module")

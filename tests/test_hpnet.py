@@ -13,8 +13,8 @@ from torch_geometric.data import Batch
 from fsn_hpnet.model import HPNet, future_targets, load_hpnet_checkpoint, predict_mask, reachable
 from fsn_hpnet.transform import (ARGOVERSE_OPTIONS, INTERACTION_OPTIONS, hpnet_argoverse_transform,
                                  hpnet_interaction_transform)
-from fsn_plugin.data.argoverse1 import Argoverse1Reader
 from fsn_plugin.data.scene import DataError
+from conftest import read_av1
 
 DESIGN = Path(__file__).resolve().parents[2] / "shared" / "design"
 SMALL = {"hidden_dim": 16, "num_heads": 2}
@@ -59,8 +59,7 @@ def test_bad_hyper_parameters():
 
 @pytest.fixture(scope="module")
 def av1_scenes(real_data):
-    reader = Argoverse1Reader(real_data / "argoverse1" / "map_centerlines")
-    return [reader.read_scene(f) for f in reader.files(real_data / "argoverse1" / "forecasting" / "train" / "data")[:2]]
+    return read_av1(real_data, "train", 2)
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ from fsn_hpnet.model import HPNet, to_global
 from fsn_plugin.plugins import AdapterManager
 from fsn_plugin.retrofit import retrofit
 from fsn_plugin.testing import check_adapter
+from conftest import read_av1
 
 SMALL = {"hidden_dim": 16, "num_heads": 2}
 HORIZONS = (10, 20, 30)
@@ -27,11 +28,7 @@ def samples(manager, scenes, variant):
 
 @pytest.fixture(scope="module")
 def av1(real_data, manager):
-    from fsn_plugin.data.argoverse1 import Argoverse1Reader
-
-    reader = Argoverse1Reader(real_data / "argoverse1" / "map_centerlines")
-    scenes = [reader.read_scene(f) for f in reader.files(real_data / "argoverse1" / "forecasting" / "train" / "data")[:2]]
-    return samples(manager, scenes, "argoverse")
+    return samples(manager, read_av1(real_data, "train", 2), "argoverse")
 
 
 @pytest.fixture(scope="module")
