@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from fsn_plugin.score.frechet import frechet_distance, frechet_prefix_distances
+from fsn_plugin.score.frechet import frechet_cut_distances, frechet_distance, frechet_prefix_distances
 
 BACKENDS = ["numba", "torch"]
 
@@ -98,6 +98,49 @@ def test_prefix_distances_equal_separate_dps(backend):
     assert torch.equal(per_pair, prefix.gather(1, own - 1))
     shared_rows = frechet_prefix_distances(x, y, None, ym, steps=torch.tensor([[4, 15]]), backend=backend)
     assert torch.equal(shared_rows, prefix[:, [3, 14]])
+
+
+@pytest.mark.parametrize("backend", ["auto", "torch"])
+def test_cut_distances_score_each_batch_at_its_own_cut(backend):
+    # one prediction batch per horizon (the IT models), each against the masked truth cut at its
+    # horizon; the numba path lays the cut curves end to end, the torch path pads them
+    g = torch.Generator().manual_seed(8)
+    cuts = [2, 5, 9, 12]
+    gt = walks(g, 7, 1, 12, 2)  # 7 agents, broadcast over 3 modes
+    mask = torch.rand(7, 1, 12, generator=g) > 0.25
+    mask[3] = False  # never observed: infinite at every cut
+    mask[4, 0, 2:] = False  # leaves before the later cuts
+    preds = [walks(g, 7, 3, f + extra, 2) for f, extra in zip(cuts, (0, 3, 0, 0))]
+    preds[1][:, :, 5:] = float("nan")  # past its cut: never read
+    preds[2].requires_grad_()  # a model's output: labels need no gradient
+    out = frechet_cut_distances(preds, gt.masked_fill(~mask.unsqueeze(-1), float("nan")), mask, cuts,
+                                backend=backend)
+    assert out.shape == (4, 7, 3)
+    for c, f in enumerate(cuts):
+        for n in range(7):
+            truth = gt[n, 0, :f][mask[n, 0, :f]]
+            for k in range(3):
+                want = brute_force(preds[c][n, k, :f].detach().numpy(), truth.numpy()) if len(truth) else float("inf")
+                assert out[c, n, k].item() == pytest.approx(want, rel=0, abs=1e-12)
+
+
+def test_cut_distances_bad_input():
+    x, y = [torch.zeros(3, 4, 2), torch.zeros(3, 6, 2)], torch.zeros(3, 6, 2)
+    with pytest.raises(ValueError, match="one curve batch per cut, got 2 and 1"):
+        frechet_cut_distances(x, y, None, [4])
+    with pytest.raises(ValueError, match="x: expected curves .* for cuts \\[5, 6\\]"):
+        frechet_cut_distances(x, y, None, [5, 6])
+    with pytest.raises(ValueError, match="x: expected curves .* one leading shape"):
+        frechet_cut_distances([torch.zeros(3, 4, 2), torch.zeros(2, 6, 2)], y, None, [4, 6])
+    with pytest.raises(ValueError, match="cuts: expected step counts in 1..6"):
+        frechet_cut_distances([torch.zeros(3, 7, 2)], y, None, [7])
+    with pytest.raises(ValueError, match="backend"):
+        frechet_cut_distances(x, y, None, [4, 6], backend="gpu")
+    x[1][1, 2] = float("nan")
+    for backend in ("auto", "torch"):
+        with pytest.raises(ValueError, match="x: NaN coordinates at valid steps"):
+            frechet_cut_distances(x, y, None, [4, 6], backend=backend)
+        assert torch.equal(frechet_cut_distances(x, y, None, [4, 2], backend=backend), torch.zeros(2, 3))  # past cut 2
 
 
 def test_broadcasting_float32_and_backends_agree():

@@ -4,9 +4,10 @@
 The DP runs on squared distances and takes one square root at the end (the same value, fewer roots).
 
 Two backends compute the same numbers:
-- ``numba`` (CPU, planar curves d = 2): the pairs of a chunk are laid side by side, one SIMD lane each,
-  and the table is swept row by row with fixed-width inner loops; chunks run in parallel on all cores.
-  The fast path for labelling whole datasets.
+- ``numba`` (CPU, planar curves d = 2): the curves are read end to end from flat points (ragged
+  curves need no padding), the pairs of a chunk are laid side by side, one SIMD lane each, and the table
+  is swept row by row with fixed-width inner loops; chunks run in parallel on all cores. The fast path
+  for labelling whole datasets.
 - ``torch`` (any device, CUDA included, any point dimension d): the table is swept by anti-diagonals
   with whole-batch tensor operations.
 """
@@ -34,27 +35,31 @@ LANES = 32  # pairs per chunk of the numba kernel: fixed-width inner loops vecto
 
 
 @numba.njit(boundscheck=False, cache=True)
-def _gather(curve, valid, row, lanes, count, b):  # pragma: no cover - compiled
-    """Copy the valid points of ``curve`` [T, 2] to the front of lane b of ``lanes`` [T, 2, LANES] and
-    their running count to ``count[:, b]`` [T + 1]; ``valid`` [G, T] (row ``row``) or [0, T]: all valid."""
+def _gather(points, valid, start, steps, lanes, count, b):  # pragma: no cover - compiled
+    """Copy the valid points among ``points[start: start + steps]`` ([P, 2], curves end to end) to the
+    front of lane b of ``lanes`` [T, 2, LANES] and their running count to ``count[:steps + 1, b]``;
+    ``valid`` [P] (beside ``points``) or [0]: all valid."""
     k = 0
-    for i in range(curve.shape[0]):
-        if valid.shape[0] == 0 or valid[row, i]:
-            lanes[k, 0, b], lanes[k, 1, b] = curve[i, 0], curve[i, 1]
+    for i in range(steps):
+        if valid.shape[0] == 0 or valid[start + i]:
+            lanes[k, 0, b], lanes[k, 1, b] = points[start + i, 0], points[start + i, 1]
             k += 1
         count[i + 1, b] = k
 
 
 @numba.njit(parallel=True, boundscheck=False, error_model="numpy", cache=True)
-def _frechet_cells(x, y, x_valid, y_valid, x_index, y_index, x_steps, y_steps, threads, out):  # pragma: no cover
+def _frechet_cells(x, y, x_valid, y_valid, x_start, y_start, x_index, y_index, x_steps, y_steps, n, m,
+                   threads, out):  # pragma: no cover
     """Squared Fréchet distances of B pairs of planar curves, at Q prefix queries each.
 
     Args:
-        x: [Gx, n, 2] and y: [Gy, m, 2] curves (any value at invalid steps), x_valid [Gx, n] and
-            y_valid [Gy, m] their validity ([0, n] / [0, m]: every step valid); pair b is
-            ``(x[x_index[b]], y[y_index[b]])``.
+        x: [Px, 2] and y: [Py, 2] the points of each side's distinct curves, end to end (any value at
+            invalid steps); x_valid [Px] and y_valid [Py] their validity ([0]: every step valid). Curve
+            g of x starts at point ``x_start[g]`` (y: ``y_start[g]``); pair b is the curves
+            ``(x_index[b], y_index[b])``.
         x_steps, y_steps: [P, Q] query q of pair b is the pair of the curves' valid points among their
             first ``x_steps[p, q]`` and ``y_steps[p, q]`` steps, p = b (P = B: per pair) or 0 (P = 1).
+            A curve needs only the steps its queries reach: at most n (x) and m (y).
         threads: how many threads share the chunks (numba's thread count).
         out: [B, Q] filled with the squared distances; left untouched (``inf``) where a query's curve
             has no valid point.
@@ -64,7 +69,7 @@ def _frechet_cells(x, y, x_valid, y_valid, x_index, y_index, x_steps, y_steps, t
     cells, not the longest pair's. Query answers are read off the row buffer as each row is finished.
     Each thread allocates its buffers once and takes every ``threads``-th chunk.
     """
-    total, n, m, queries = x_index.shape[0], x.shape[1], y.shape[1], x_steps.shape[1]
+    total, queries = x_index.shape[0], x_steps.shape[1]
     per_pair = x_steps.shape[0] > 1
     chunks = (total + LANES - 1) // LANES
     for thread in numba.prange(threads):  # buffers once per thread; chunks dealt out in turn
@@ -81,9 +86,13 @@ def _frechet_cells(x, y, x_valid, y_valid, x_index, y_index, x_steps, y_steps, t
         for chunk in range(thread, chunks, threads):
             b0 = chunk * LANES
             width = min(total, b0 + LANES) - b0
-            for b in range(width):
-                _gather(x[x_index[b0 + b]], x_valid, x_index[b0 + b], xs, x_count, b)
-                _gather(y[y_index[b0 + b]], y_valid, y_index[b0 + b], ys, y_count, b)
+            for b in range(width):  # each lane's curves, as far as its queries reach
+                p = b0 + b if per_pair else 0
+                x_reach, y_reach = 0, 0
+                for q in range(queries):
+                    x_reach, y_reach = max(x_reach, x_steps[p, q]), max(y_reach, y_steps[p, q])
+                _gather(x, x_valid, x_start[x_index[b0 + b]], x_reach, xs, x_count, b)
+                _gather(y, y_valid, y_start[y_index[b0 + b]], y_reach, ys, y_count, b)
             # the queries of the chunk as events per DP row (a counting sort by row)
             starts[:] = 0
             n_used, m_used = 0, 0
@@ -126,36 +135,47 @@ def _frechet_cells(x, y, x_valid, y_valid, x_index, y_index, x_steps, y_steps, t
                         cost, up = dx * dx + dy * dy, table[0, b]
                         corner[b] = up
                         table[0, b] = cost if cost > up else up
-                    for j in range(1, m_used):
-                        yj0, yj1 = ys[j, 0], ys[j, 1]
-                        here, left = table[j], table[j - 1]
+                    for j in range(1, m_used):  # plain indexing: no array views in the hot loop
                         for b in range(LANES):
-                            dx, dy = xi0[b] - yj0[b], xi1[b] - yj1[b]
+                            dx, dy = xi0[b] - ys[j, 0, b], xi1[b] - ys[j, 1, b]
                             cost = dx * dx + dy * dy
-                            up, lf, dg = here[b], left[b], corner[b]
-                            best = up if up < lf else lf
-                            best = dg if dg < best else best
+                            up, dg = table[j, b], corner[b]
+                            best = up if up < dg else dg  # the left cell, just written, enters last
+                            lf = table[j - 1, b]
+                            best = lf if lf < best else best
                             corner[b] = up
-                            here[b] = cost if cost > best else best
+                            table[j, b] = cost if cost > best else best
                 for e in range(starts[i], starts[i + 1]):
                     out[b0 + event_lane[e], event_query[e]] = table[event_col[e], event_lane[e]]
     return out
 
 
-def _numba_sq(pairs: CurvePairs, x_steps: Tensor, y_steps: Tensor) -> Tensor:
-    """[Q, B] squared distances of the queries (x_steps, y_steps) [1 or B, Q]."""
-    x, y = pairs.x_curves.contiguous().numpy(), pairs.y_curves.contiguous().numpy()
-    out = np.full((pairs.x_index.shape[0], x_steps.shape[1]), np.inf, dtype=x.dtype)
-    x_valid, y_valid = (np.empty((0, curve.shape[1]), bool) if valid is None else valid.contiguous().numpy()
-                        for curve, valid in ((x, pairs.x_valid), (y, pairs.y_valid)))
+def _run_kernel(x: Tensor, y: Tensor, x_valid: Tensor | None, y_valid: Tensor | None, x_start: Tensor,
+                y_start: Tensor, x_index: Tensor, y_index: Tensor, x_steps: Tensor, y_steps: Tensor,
+                n: int, m: int) -> Tensor:
+    """[B, Q] squared distances from :func:`_frechet_cells` (its arguments, as CPU tensors)."""
+    array = lambda t: t.contiguous().numpy()  # noqa: E731
+    no_mask = np.empty(0, bool)
+    out = np.full((x_index.shape[0], x_steps.shape[1]), np.inf, dtype=array(x).dtype)
     torch_threads = torch.get_num_threads()
     try:
-        _frechet_cells(x, y, x_valid, y_valid, pairs.x_index.numpy(), pairs.y_index.numpy(),
-                       x_steps.contiguous().numpy(), y_steps.contiguous().numpy(), numba.get_num_threads(), out)
+        _frechet_cells(array(x), array(y), no_mask if x_valid is None else array(x_valid),
+                       no_mask if y_valid is None else array(y_valid), array(x_start), array(y_start),
+                       array(x_index), array(y_index), array(x_steps), array(y_steps), n, m,
+                       numba.get_num_threads(), out)
     finally:  # numba's OpenMP layer sets this thread's team size, which torch reads as its own thread count
         if torch.get_num_threads() != torch_threads:
             torch.set_num_threads(torch_threads)
-    return torch.from_numpy(out).t()
+    return torch.from_numpy(out)
+
+
+def _numba_sq(pairs: CurvePairs, x_steps: Tensor, y_steps: Tensor) -> Tensor:
+    """[Q, B] squared distances of the queries (x_steps, y_steps) [1 or B, Q]."""
+    (gx, n, _), (gy, m, _) = pairs.x_curves.shape, pairs.y_curves.shape
+    flat = lambda valid: None if valid is None else valid.reshape(-1)  # noqa: E731
+    return _run_kernel(pairs.x_curves.reshape(-1, 2), pairs.y_curves.reshape(-1, 2), flat(pairs.x_valid),
+                       flat(pairs.y_valid), torch.arange(gx) * n, torch.arange(gy) * m, pairs.x_index,
+                       pairs.y_index, x_steps, y_steps, n, m).t()
 
 
 def _exact_step(up: Tensor, left: Tensor, corner: Tensor, cost: Tensor) -> Tensor:
@@ -222,3 +242,73 @@ def frechet_prefix_distances(x: Tensor, y: Tensor, x_mask: Tensor | None = None,
     """
     pairs = prepare_pairs(x, y, x_mask, y_mask)
     return _solve(pairs, *prefix_steps(pairs, steps), backend).t().reshape(*pairs.batch_shape, -1)
+
+
+def frechet_cut_distances(x: Sequence[Tensor], y: Tensor, y_mask: Tensor | None, cuts: Sequence[int], *,
+                          backend: str = "auto") -> Tensor:
+    """out[c] = d_F(x[c][..., :cuts[c], :], y[..., :cuts[c], :]): one batch of curves per cut, one launch.
+
+    The IT models' labels: one prediction per horizon, each scored at its own horizon. On the numba
+    backend the cut curves are laid end to end (no padded stack); elsewhere they are stacked, padded.
+
+    Args:
+        x: C tensors [..., >= cuts[c], d] with one leading shape; steps past a cut are never read (they
+            may hold NaN).
+        y: [..., T, d] curves whose leading dimensions broadcast with x's; y_mask [..., T] or None.
+        cuts: C step counts in 1..T.
+
+    Returns:
+        [C, ...] distances; ``inf`` where a cut curve of ``y`` has no valid step.
+    """
+    if len(x) != len(cuts) or not cuts:
+        raise ValueError(f"x and cuts: expected one curve batch per cut, got {len(x)} and {len(cuts)}")
+    steps = max(cuts)
+    if {tuple(c.shape[:-2]) for c in x} != {tuple(x[0].shape[:-2])} or any(c.shape[-2] < f for c, f in zip(x, cuts)):
+        raise ValueError("x: expected curves [..., >= cut, d] with one leading shape, got "
+                         f"{[tuple(c.shape) for c in x]} for cuts {list(cuts)}")
+    if min(cuts) < 1 or steps > y.shape[-2]:
+        raise ValueError(f"cuts: expected step counts in 1..{y.shape[-2]}, got {list(cuts)}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    dims = x[0].shape[-1]
+    on_numba = backend != "torch" and dims == 2 and x[0].device.type == "cpu"
+    with torch.no_grad():
+        return (_cuts_end_to_end if on_numba else _cuts_padded)(x, y, y_mask, cuts, backend)
+
+
+def _cuts_padded(x: Sequence[Tensor], y: Tensor, y_mask: Tensor | None, cuts: Sequence[int],
+                 backend: str) -> Tensor:
+    """:func:`frechet_cut_distances` on any backend: the cut curves stacked, zero padded, [C, ..., T, d]."""
+    steps, dims = max(cuts), x[0].shape[-1]
+    padded = x[0].new_empty(len(x), *x[0].shape[:-2], steps, dims)
+    for c, (curve, f) in enumerate(zip(x, cuts)):
+        padded[c, ..., :f, :] = curve[..., :f, :]
+        padded[c, ..., f:, :] = 0.0
+    cut = torch.as_tensor(cuts, device=y.device).reshape(-1, *[1] * (padded.dim() - 2))  # [C, 1.., 1]
+    mask = None if y_mask is None else y_mask[..., :steps]
+    return frechet_prefix_distances(padded, y[..., :steps, :], None, mask, steps=cut, backend=backend).squeeze(-1)
+
+
+def _cuts_end_to_end(x: Sequence[Tensor], y: Tensor, y_mask: Tensor | None, cuts: Sequence[int],
+                     backend: str) -> Tensor:
+    """:func:`frechet_cut_distances` on the numba kernel: the cut curves end to end, no padding."""
+    steps, dims = max(cuts), x[0].shape[-1]
+    lead, count = x[0].shape[:-2], x[0].shape[:-2].numel()
+    # the broadcast pairs (and y's checks) from x's first steps; x itself goes end to end below
+    pairs = prepare_pairs(x[0][..., :1, :], y[..., :steps, :], None, None if y_mask is None else y_mask[..., :steps])
+    per_cut = torch.as_tensor(cuts).repeat_interleave(count)  # [C * G] each curve's step count, in order
+    x_start = torch.cumsum(per_cut, 0) - per_cut
+    points = x[0].new_empty(int(per_cut.sum()), dims, dtype=pairs.y_curves.dtype)
+    offset = 0
+    for curve, f in zip(x, cuts):
+        points[offset: offset + count * f].view(*lead, f, dims).copy_(curve[..., :f, :])
+        offset += count * f
+    if not bool(torch.isfinite(points.sum())) and bool(torch.isnan(points).any()):
+        raise ValueError("x: NaN coordinates at valid steps (within a cut)")
+    x_index = (pairs.x_index + count * torch.arange(len(cuts))[:, None]).reshape(-1)  # pair (c, b) -> curve
+    query = per_cut[x_index][:, None]
+    y_start = torch.arange(pairs.y_curves.shape[0]) * steps
+    y_valid = None if pairs.y_valid is None else pairs.y_valid.reshape(-1)
+    squared = _run_kernel(points, pairs.y_curves.reshape(-1, 2), None, y_valid, x_start, y_start, x_index,
+                          pairs.y_index.repeat(len(cuts)), query, query, steps, steps)
+    return squared.sqrt().reshape(len(cuts), *pairs.batch_shape)

@@ -15,7 +15,7 @@ from collections.abc import Callable, Mapping, Sequence
 import torch
 from torch import Tensor
 
-from fsn_plugin.score.frechet import frechet_prefix_distances
+from fsn_plugin.score.frechet import frechet_cut_distances, frechet_prefix_distances
 from fsn_plugin.score.soft import fdk_distance, soft_frechet_distance
 
 REDUCTIONS = ("min", "top1", "all", "scene")
@@ -34,25 +34,6 @@ def frechet_score(pred: Tensor, gt: Tensor, gt_mask: Tensor | None, horizons: Se
     mask = None if gt_mask is None else gt_mask[..., : steps[-1]]
     prefix = frechet_prefix_distances(pred[..., : steps[-1], :], gt[..., : steps[-1], :], None, mask, steps=steps)
     return prefix[..., [steps.index(f) for f in horizons]]
-
-
-def frechet_per_horizon(preds: Sequence[Tensor], gt: Tensor, gt_mask: Tensor | None,
-                        horizons: Sequence[int]) -> Tensor:
-    """[..., H] exact Fréchet distance of ``preds[h][..., :f, :]`` and ``gt[..., :f, :]``, f = horizons[h].
-
-    One prediction per horizon (the IT models): every (prediction, horizon) pair of the batch goes to the
-    kernel in one launch, each cut at its own horizon (per-pair prefix queries). ``preds[h]``
-    [..., >= f, 2] and ``gt`` [..., T, 2] broadcast as in :func:`frechet_score`.
-    """
-    steps = max(horizons)
-    x = preds[0].new_empty(len(horizons), *preds[0].shape[:-2], steps, preds[0].shape[-1])  # [H, ..., T, 2]
-    for h, (p, f) in enumerate(zip(preds, horizons)):
-        x[h, ..., :f, :] = p[..., :f, :]
-        x[h, ..., f:, :] = 0.0  # steps past a horizon never enter its query (they may hold NaN in p)
-    cut = torch.as_tensor(horizons, device=gt.device).reshape(-1, *[1] * (x.dim() - 2))  # [H, 1.., 1]
-    mask = None if gt_mask is None else gt_mask[..., :steps]
-    prefix = frechet_prefix_distances(x, gt[..., :steps, :], None, mask, steps=cut)  # [H, ..., 1]
-    return prefix.squeeze(-1).movedim(0, -1)
 
 
 def fde_score(pred: Tensor, gt: Tensor, gt_mask: Tensor | None, horizons: Sequence[int]) -> Tensor:
@@ -144,7 +125,7 @@ def horizon_scores(pred: Tensor | Mapping[int, Tensor], gt: Tensor, horizons: Se
     for f in horizons:
         shared.setdefault(id(steps[f]), []).append(f)
     if len(shared) > 1 and score_fn is frechet_score:
-        distances = frechet_per_horizon([steps[f] for f in horizons], target, mask, horizons)  # [N, K, H]
+        distances = frechet_cut_distances([steps[f] for f in horizons], target, mask, horizons).movedim(0, -1)  # [N, K, H]
     else:
         columns = {}
         for group in shared.values():
