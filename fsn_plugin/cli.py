@@ -158,7 +158,7 @@ def parser() -> argparse.ArgumentParser:
         p.add_argument("--quiet", action="store_true", help="no progress bars or epoch lines (stage lines stay)")
         p.add_argument("--devices", type=_at_least(1), help="processes (devices) every training runs on: train.devices")
         p.add_argument("--strategy", help="auto, ddp or ddp_spawn: train.strategy")
-        p.add_argument("--precision", help="32, bf16-mixed or 16-mixed: train.precision")
+        p.add_argument("--precision", help="32, 64, bf16-mixed or 16-mixed: train.precision")
         p.add_argument("--accelerator", help="auto, cpu, cuda or gpu: train.accelerator")
 
     p = sub.add_parser("run", help="run the paper's protocol for a config")
@@ -208,10 +208,11 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_prepare)
 
     p = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
-    p.add_argument("what", choices=["frechet", "data", "overhead", "train"], help="what to measure")
+    p.add_argument("what", choices=["frechet", "data", "overhead", "train", "precision"], help="what to measure")
     p.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
-    p.add_argument("--adapter", default="hivt", help="overhead, train: the backbone")
-    p.add_argument("--device", default="cpu", help="overhead: cpu or cuda")
+    p.add_argument("--adapter", default="hivt", help="overhead, train, precision: the backbone")
+    p.add_argument("--device", default="cpu", help="overhead, precision: cpu or cuda")
+    p.add_argument("--steps", type=_at_least(1), help="precision: timed steps per precision (default 40)")
     p.add_argument("--model", action="append", default=[], type=_model_option, metavar="KEY=VALUE",
                    help="overhead: an adapter option over its default, e.g. hidden_dim=32 (repeatable)")
     p.set_defaults(func=cmd_bench)

@@ -59,7 +59,7 @@ DEFAULTS: dict[str, Any] = {
         "devices": 1,
         "num_nodes": 1,
         "strategy": "auto",  # auto, ddp (starts the other ranks as new runs of the command), ddp_spawn
-        "precision": "32",  # 32, bf16-mixed, 16-mixed
+        "precision": "32",  # 32, 64, bf16-mixed, 16-mixed
         "accelerator": "auto",  # auto (the device key's type), cpu, cuda, gpu
         "loggers": ["csv"],  # per-step loss terms under <run>/logs: csv, tensorboard (needs tensorboardX)
     },
@@ -237,8 +237,8 @@ def eval_metrics(config: dict) -> str:
 
 
 def _validate(config: dict) -> None:
-    if config["train"]["precision"] == 32:  # YAML reads an unquoted 32 as a number
-        config["train"]["precision"] = "32"
+    if config["train"]["precision"] in (32, 64):  # YAML reads an unquoted 32 as a number
+        config["train"]["precision"] = str(config["train"]["precision"])
     for dotted, options in CHOICES.items():
         if get(config, dotted) not in options:
             raise ConfigError(f"config: '{dotted}' must be one of {options}, got {get(config, dotted)!r}")

@@ -97,7 +97,7 @@ def kl_term(fsn: FlexiSteps, call: DecoderCall, groups: Sequence[RoutedGroup], l
     bank = fsn.bank
     best = torch.where(labels > 0, bank.route(labels.clamp(min=1)), -1)
     ran = {g.horizon: g for g in groups if len(g.index) == len(labels)}  # groups that saw every agent
-    total, count = labels.new_zeros((), dtype=torch.float32), 0
+    total, count = labels.new_zeros((), dtype=torch.get_default_dtype()), 0
     for group in groups:
         teacher_h = best[group.index]
         for f in torch.unique(teacher_h).tolist():

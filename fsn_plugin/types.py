@@ -117,14 +117,24 @@ class Prediction(_TensorFields):
         return self.logits.softmax(-1)
 
 
-def move_batch(batch: Any, device: torch.device | str) -> Any:
-    """Move a backbone batch to ``device``: anything with ``.to``, or nested tuples/lists/dicts of it."""
+def move_batch(batch: Any, device: torch.device | str, dtype: torch.dtype | None = None) -> Any:
+    """Move a backbone batch to ``device``: a tensor, anything with ``.to`` (a PyG batch), or nested
+    tuples/lists/dicts of them; with ``dtype``, its floating-point tensors are cast to it too (PyG
+    batches through their ``apply``)."""
+    if isinstance(batch, Tensor):
+        return batch.to(device, dtype) if dtype is not None and batch.is_floating_point() else batch.to(device)
     if hasattr(batch, "to"):
-        return batch.to(device)
+        moved = batch.to(device)
+        if dtype is None:
+            return moved
+        if not hasattr(moved, "apply"):
+            raise TypeError(f"cannot cast a batch of type {type(batch).__name__} to {dtype}: it has no apply(); "
+                            "collate into tensors or a PyG batch")
+        return moved.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
     if isinstance(batch, dict):
-        return {key: move_batch(value, device) for key, value in batch.items()}
+        return {key: move_batch(value, device, dtype) for key, value in batch.items()}
     if isinstance(batch, (tuple, list)):
-        return type(batch)(move_batch(value, device) for value in batch)
+        return type(batch)(move_batch(value, device, dtype) for value in batch)
     return batch
 
 

@@ -5,6 +5,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+import torch
 
 from fsn_plugin.bench._common import run_with_tree_memory
 
@@ -115,6 +116,25 @@ def test_bench_train_prints_both_comparisons_with_consistent_positive_numbers(re
     assert abs(scaling - positive(two[4]) / positive(one[4])) <= 0.01 + 0.01 * scaling
     assert two[6].endswith("met" if scaling >= train.SCALING_GOAL else "missed")
     assert re.search(r"1-minute load average \d+\.\d before, \d+\.\d after", text)
+
+
+def test_bench_precision_trains_fsn_hivt_at_each_precision_from_the_same_start(real_data):
+    from fsn_plugin.bench.precision import bench_precision
+    from fsn_plugin.plugins import PluginError
+
+    with pytest.raises(PluginError, match="adapter 'example' is not supported"):
+        bench_precision("example", quick=True)
+    if not torch.cuda.is_available():
+        with pytest.raises(PluginError, match="device 'cuda' is not available here"):
+            bench_precision(device="cuda", quick=True)
+    text = bench_precision(quick=True)
+    print(text)
+    rows = {cells[0]: cells for cells in ([c.strip() for c in line.strip("|").split("|")]
+                                          for line in text.splitlines() if line.startswith("| ") and "ms" not in line)}
+    assert set(rows) == {"32-true", "bf16-mixed"}
+    assert rows["32-true"][2] == "1.00x" and all(row[4] == "yes" and float(row[1]) > 0 for row in rows.values())
+    full, mixed = float(rows["32-true"][5]), float(rows["bf16-mixed"][5])
+    assert 0 < abs(mixed - full) < 0.05 * abs(full)  # bfloat16 arithmetic ran: close to, not equal to, fp32
 
 
 def test_overhead_model_options_are_checked_before_any_work(capsys):

@@ -15,6 +15,17 @@ def test_defaults_yaml_and_overrides(tmp_path):
     assert config["model"] == {"dim": 32} and config["fsn"]["lambda_kl"] == 0.5
 
 
+def test_unquoted_precisions_read_as_their_names(tmp_path):
+    from fsn_plugin.protocol.engine import Engine
+
+    path = tmp_path / "c.yaml"
+    for written in ("32", "64", "'64'", "bf16-mixed"):
+        path.write_text(f"name: x\ntrain: {{precision: {written}}}\n")
+        config = load_config(path)
+        assert config["train"]["precision"] == written.strip("'")
+    assert Engine.fabric_options(load_config(path, ["train.precision=64"]))["precision"] == "64-true"
+
+
 def test_hash_ignores_presentation_but_not_results():
     base = load_config({"name": "a"})
     assert config_hash(base) == config_hash(load_config({"name": "a", "output": {"plots": False}}))

@@ -124,6 +124,33 @@ def test_two_processes_give_the_table_of_one_with_the_doubled_batch(runs):
     assert {"ir", "labels", "irft_s0", "fsn_frechet_kl_s0", "eval"} <= set(manifest["stages"])
 
 
+def test_at_precision_64_the_two_agree_to_float64_rounding(synthetic_data, tmp_path):
+    # the same reduction-order differences as above, now of float64 numbers: per agent 1e-9, where
+    # float32 runs differ by about 1e-6; models, latents and batches are all float64
+    finish(launch(micro_config(synthetic_data, tmp_path, "two"), *TWO, "--precision", "64"))
+    finish(launch(micro_config(synthetic_data, tmp_path, "one"), "--precision", "64"))
+    one, two = (np.load(tmp_path / name / "per_agent.npz") for name in ("one", "two"))
+    compared = [key for key in one.files if one[key].dtype.kind == "f" and ("FSN" in key or "IR" in key)]
+    assert len(compared) > 10
+    for key in compared:
+        np.testing.assert_allclose(two[key], one[key], rtol=1e-9, atol=1e-9, err_msg=key)
+    for name in ("ir", "irft_s0", "fsn_frechet_kl_s0", "apm_frechet"):
+        weights = torch.load(tmp_path / "two" / "checkpoints" / f"{name}.pt", weights_only=True)["modules"]
+        assert {value.dtype for module in weights for value in module.values() if value.is_floating_point()} == \
+            {torch.float64}, name
+
+
+def test_the_default_dtype_is_the_runs_only_inside_it():
+    from fsn_plugin.protocol.engine import default_dtype, precision_dtype
+
+    assert precision_dtype("64") == torch.float64 and precision_dtype("bf16-mixed") == torch.float32
+    with pytest.raises(RuntimeError, match="inside"):
+        with default_dtype(torch.float64):
+            assert torch.ones(1).dtype == torch.float64
+            raise RuntimeError("inside")
+    assert torch.get_default_dtype() == torch.float32
+
+
 def test_loggers_write_one_scalar_per_loss_term_per_step(runs):
     import csv
 

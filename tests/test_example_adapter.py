@@ -73,3 +73,22 @@ def test_protocol_hooks_build_transform_and_collate(manager, synthetic_data):
     batch = manager.hook.fsn_collate(samples=[sample, copy.copy(sample)])
     traj, logits = model(batch)
     assert traj.shape == (2 * sample.num_nodes, 6, 10, 2)
+
+
+def test_batches_move_and_cast_to_the_runs_dtype(example_batch):
+    from fsn_plugin.types import move_batch
+
+    cast = move_batch(example_batch, "cpu", torch.float64)  # a PyG batch: through its apply()
+    for key, value in example_batch.to_dict().items():
+        if isinstance(value, torch.Tensor):
+            want = torch.float64 if value.is_floating_point() else value.dtype
+            assert cast[key].dtype == want and torch.equal(cast[key].to(value.dtype), value), key
+    nested = move_batch({"a": [torch.ones(2), torch.arange(3)]}, "cpu", torch.float64)
+    assert nested["a"][0].dtype == torch.float64 and nested["a"][1].dtype == torch.int64
+    assert move_batch(torch.ones(2), "cpu").dtype == torch.float32  # no dtype: moved only
+
+    class Opaque:
+        def to(self, device):
+            return self
+    with pytest.raises(TypeError, match="cannot cast a batch of type Opaque to torch.float64: it has no apply"):
+        move_batch(Opaque(), "cpu", torch.float64)

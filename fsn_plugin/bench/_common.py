@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 AV1_TRAIN_SEQUENCES = 205_942
+HIVT_LR, HIVT_WEIGHT_DECAY = 5e-4, 1e-4  # the HiVT authors' AdamW settings (official_hparams)
 
 
 CHECKOUT = Path(__file__).resolve().parents[2]  # the folder holding fsn_plugin/
@@ -77,3 +78,25 @@ def run_with_tree_memory(command: list[str], interval_s: float = 0.02) -> tuple[
     if process.returncode:
         raise RuntimeError(f"{' '.join(command[:3])} ... failed ({process.returncode}): {captured['err'].strip()[-2000:]}")
     return captured["out"], peak_pss / 1024, peak_rss / 1024
+
+
+def av1_train_batches(manager, options: dict, count: int, size: int) -> list:
+    """``count`` batches of ``size`` consecutive shared Argoverse 1 train sequences, in the form of the
+    adapter of ``manager`` (an :class:`~fsn_plugin.plugins.AdapterManager`) with model ``options``.
+
+    Raises:
+        DataError: the sample is missing or holds fewer than ``count * size`` sequences.
+    """
+    from fsn_plugin.data.argoverse1 import Argoverse1Reader
+    from fsn_plugin.data.scene import DataError
+
+    root = shared_data_root() / "argoverse1"
+    split = root / "forecasting" / "train" / "data"
+    if not split.is_dir():
+        raise DataError(split, "missing data", "no Argoverse 1 train sample here (set FSN_SHARED_DATA)")
+    reader = Argoverse1Reader(root / "map_centerlines")
+    files = reader.files(split)[: count * size]
+    if len(files) < count * size:
+        raise DataError(split, "too few files", f"{len(files)} sequences, the benchmark needs {count * size}")
+    samples = [manager.hook.fsn_transform(scene=reader.read_scene(f), options=options) for f in files]
+    return [manager.hook.fsn_collate(samples=samples[i: i + size]) for i in range(0, len(samples), size)]

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from fsn_plugin.baselines import constant_velocity
-from fsn_plugin.bench._common import shared_data_root
+from fsn_plugin.bench._common import av1_train_batches
 from fsn_plugin.config import ConfigError
 from fsn_plugin.plugins import AdapterManager
 from fsn_plugin.retrofit import FlexiSteps, retrofit
@@ -54,16 +54,6 @@ class _SavedBytes:
 def _state_bytes(modules) -> int:
     """Weights, gradients and AdamW's two moments of the trained parameters."""
     return 4 * sum(p.numel() * p.element_size() for m in modules for p in m.parameters() if p.requires_grad)
-
-
-def _batches(manager: AdapterManager, options: dict, count: int, size: int, device) -> list:
-    from fsn_plugin.data.argoverse1 import Argoverse1Reader
-
-    root = shared_data_root() / "argoverse1"
-    reader = Argoverse1Reader(root / "map_centerlines")
-    files = reader.files(root / "forecasting" / "train" / "data")[: count * size]
-    samples = [manager.hook.fsn_transform(scene=reader.read_scene(f), options=options) for f in files]
-    return [move_batch(manager.hook.fsn_collate(samples=samples[i: i + size]), device) for i in range(0, len(samples), size)]
 
 
 def _labels(fsn: FlexiSteps, batch) -> Tensor:
@@ -100,7 +90,7 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
     if unknown:
         raise ConfigError(f"--model {unknown[0]}: not an option of adapter {adapter!r} ({', '.join(sorted(options))})")
     options = {**options, **(model or {})}
-    batches = _batches(manager, options, 2 if quick else 4, 8 if quick else 16, device)
+    batches = [move_batch(b, device) for b in av1_train_batches(manager, options, 2 if quick else 4, 8 if quick else 16)]
     horizon = options["future_steps"]
     torch.manual_seed(0)
     plain = manager.hook.fsn_build_model(options=options, horizon=horizon).to(device)  # no FSN hooks on it

@@ -27,31 +27,11 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from fsn_plugin.bench._common import shared_data_root
-from fsn_plugin.data.scene import DataError
+from fsn_plugin.bench._common import HIVT_LR, HIVT_WEIGHT_DECAY, av1_train_batches
 from fsn_plugin.plugins import AdapterManager, PluginError
 
 OFFICIAL_GOAL = 0.8  # ours / official training-step time, at most
 SCALING_GOAL = 1.6  # 2-process / 1-process throughput, at least
-LR, WEIGHT_DECAY = 5e-4, 1e-4  # the authors' AdamW settings (official_hparams)
-
-
-def _batches(manager: AdapterManager, options: dict, count: int, size: int) -> list:
-    """``count`` batches of ``size`` consecutive shared Argoverse 1 train sequences, in the adapter's form."""
-    from fsn_plugin.data.argoverse1 import Argoverse1Reader
-
-    root = shared_data_root() / "argoverse1"
-    split = root / "forecasting" / "train" / "data"
-    if not split.is_dir():
-        raise DataError(split, "missing data", "no Argoverse 1 train sample here (set FSN_SHARED_DATA)")
-    reader = Argoverse1Reader(root / "map_centerlines")
-    files = reader.files(split)[: count * size]
-    if len(files) < count * size:
-        raise DataError(split, "too few files", f"{len(files)} sequences, the benchmark needs {count * size}")
-    samples = [manager.hook.fsn_transform(scene=reader.read_scene(f), options=options) for f in files]
-    return [manager.hook.fsn_collate(samples=samples[i: i + size]) for i in range(0, len(samples), size)]
-
-
 def _our_loss(manager: AdapterManager, model, batch, forward=None) -> torch.Tensor:
     """HiVT's loss of ``model`` on ``batch`` through the adapter (every agent, the full horizon); ``forward``
     (default ``model``) runs the forward pass, e.g. a DistributedDataParallel wrapper of ``model``."""
@@ -107,7 +87,7 @@ def _against_official(manager: AdapterManager, options: dict, batches: list, rou
     optimizers = {}
     for name, (model, _) in steps.items():
         model.train()
-        optimizers[name] = torch.optim.AdamW(model.parameters(), lr=LR, weight_decay=WEIGHT_DECAY)
+        optimizers[name] = torch.optim.AdamW(model.parameters(), lr=HIVT_LR, weight_decay=HIVT_WEIGHT_DECAY)
     for round_ in range(rounds + 1):  # round 0 warms up
         for batch in batches:
             for name, (_, step) in steps.items():
@@ -156,7 +136,7 @@ def _rank_main(rank: int, world: int, port: int, adapter: str, options: dict, sh
         torch.manual_seed(0)
         model = manager.hook.fsn_build_model(options=options, horizon=options["future_steps"]).train()
         forward = torch.nn.parallel.DistributedDataParallel(model)
-        optimizer = torch.optim.AdamW(model.parameters(), lr=LR, weight_decay=WEIGHT_DECAY)
+        optimizer = torch.optim.AdamW(model.parameters(), lr=HIVT_LR, weight_decay=HIVT_WEIGHT_DECAY)
 
         def step(i: int) -> None:
             batch = shares[rank][i % len(shares[rank])]
@@ -207,7 +187,7 @@ def bench_train(adapter: str = "hivt", quick: bool = False) -> str:
     manager = AdapterManager(adapter)
     options = manager.hook.fsn_model_options()
     count, size = (2, 2) if quick else (4, 8)  # batches (an even number: half per process of 2) and sequences
-    batches = _batches(manager, options, count, size)
+    batches = av1_train_batches(manager, options, count, size)
     agents = statistics.mean(b.num_nodes for b in batches)
     lines = [f"adapter {adapter} (HiVT-{options['embed_dim']}) on CPU: {count} batches of {size} Argoverse 1 train "
              f"sequences ({agents:.0f} agents per batch on average); step = forward, HiVT's loss, backward, AdamW", ""]

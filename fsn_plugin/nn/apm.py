@@ -30,7 +30,7 @@ class APMHead(nn.Module):
         hidden = hidden or latent_dim
         self.mlp = nn.Sequential(nn.Linear(latent_dim, hidden), nn.LayerNorm(hidden), nn.ReLU(),
                                  nn.Dropout(dropout), nn.Linear(hidden, len(self.horizons)))
-        self.register_buffer("horizon_values", torch.tensor(self.horizons, dtype=torch.float32), persistent=False)
+        self.register_buffer("horizon_values", torch.tensor([float(f) for f in self.horizons]), persistent=False)
 
     def forward(self, latent: Tensor) -> Tensor:
         return self.mlp(latent)

@@ -25,9 +25,26 @@ import torch
 from torch import Tensor, nn
 
 STRATEGIES = ("auto", "ddp", "ddp_spawn")
-PRECISIONS = ("32", "bf16-mixed", "16-mixed")
+PRECISIONS = ("32", "64", "bf16-mixed", "16-mixed")
 ACCELERATORS = ("auto", "cpu", "cuda", "gpu")
-_FABRIC_PRECISION = {"32": "32-true", "bf16-mixed": "bf16-mixed", "16-mixed": "16-mixed"}
+_FABRIC_PRECISION = {"32": "32-true", "64": "64-true", "bf16-mixed": "bf16-mixed", "16-mixed": "16-mixed"}
+
+
+def precision_dtype(precision: str) -> torch.dtype:
+    """The dtype of a run's parameters and batches for ``train.precision``: float64 under ``64``
+    (Fabric's ``64-true``), float32 otherwise (the mixed precisions cast inside autocast)."""
+    return torch.float64 if str(precision) == "64" else torch.float32
+
+
+@contextlib.contextmanager
+def default_dtype(dtype: torch.dtype) -> Iterator[None]:
+    """torch's default dtype set to ``dtype`` inside the block (models built there take it), restored after."""
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(before)
 
 
 class Engine:

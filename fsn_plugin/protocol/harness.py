@@ -29,7 +29,6 @@ from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, writ
 from fsn_plugin.protocol.training import stage_seed
 from fsn_plugin.strategies.base import Strategy, Trained
 from fsn_plugin.strategies.baselines import Finetuned, control_name
-from fsn_plugin.types import move_batch
 
 # what LaKD reports (Li et al., NeurIPS 2024, Table 1: HiVT on the full Argoverse 1, K = 6, minADE / minFDE /
 # MR averaged over observation lengths 2..20); method.md, "FLN and LaKD"
@@ -84,7 +83,7 @@ class Harness:
 
         def on_device(item, forward):
             batch, batch_labels, index = item
-            return step((move_batch(batch, self.device), None if batch_labels is None else batch_labels.to(self.device),
+            return step((protocol.to_device(batch), None if batch_labels is None else batch_labels.to(self.device),
                          index), forward)
 
         protocol.fit_stage(name, modules, on_device, protocol.finetune_batches(seed, labels),

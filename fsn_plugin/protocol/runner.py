@@ -38,7 +38,7 @@ from fsn_plugin.io import atomic_torch_save, atomic_write_json, load_checkpoint
 from fsn_plugin.nn import APMHead
 from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager, get_score
 from fsn_plugin.progress import progress_bar
-from fsn_plugin.protocol.engine import Engine
+from fsn_plugin.protocol.engine import Engine, default_dtype, precision_dtype
 from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, write_columns
 from fsn_plugin.protocol.frames import RigidFrame, fit_frame, matched_by_distance
 from fsn_plugin.protocol.harness import run_comparison
@@ -123,6 +123,7 @@ class Protocol:
                               f"(its options: {', '.join(sorted(defaults))})")
         self.options = {**defaults, **config["model"], "future_steps": config["horizons"]["future"]}
         self.device = engine.device or torch.device(config["device"])
+        self.dtype = precision_dtype(config["train"]["precision"])
         self.F = config["horizons"]["future"]
         self.seed = config["seed"]
         self.seeds = config["seeds"] or [config["seed"]]
@@ -132,6 +133,10 @@ class Protocol:
         self._latents: dict[int, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ helpers
+
+    def to_device(self, batch):
+        """A backbone batch on this run's device, its floating-point tensors in the run's dtype."""
+        return move_batch(batch, self.device, self.dtype)
 
     def log(self, message: str) -> None:
         if not self.quiet and self.engine.is_main:
@@ -256,7 +261,7 @@ class Protocol:
         train = self.cfg["train"]
 
         def step(item, forward):
-            return view.training_loss(move_batch(item[0], self.device), horizon, forward=forward,
+            return view.training_loss(self.to_device(item[0]), horizon, forward=forward,
                                       reduce=self.engine.reduce())
 
         self.fit_stage(name, [view.model], step,
@@ -270,7 +275,7 @@ class Protocol:
         loader = self._loader(samples, self.cfg["eval"]["batch_size"]) if not shard else \
             self._loader(torch.utils.data.Subset(samples, self.engine.block(len(samples))), self.cfg["eval"]["batch_size"])
         for batch, _, index in loader:
-            yield move_batch(batch, self.device), index
+            yield self.to_device(batch), index
 
     def label_predictions(self, it: dict[int, BackboneView], ir: BackboneView,
                            bank: FSNModel | None) -> Callable[[object], dict[int, Prediction]]:
@@ -332,7 +337,7 @@ class Protocol:
         bank.backbone.requires_grad_(False)
 
         def step(item, forward):
-            return forward(move_batch(item[0], self.device), labels=None, mode="loss", route="all", lambda_kl=0.0,
+            return forward(self.to_device(item[0]), labels=None, mode="loss", route="all", lambda_kl=0.0,
                            temperature=cfg["temperature"], reduce=self.engine.reduce())
 
         self.fit_stage("label_bank", [bank.backbone, bank.fsn], step,
@@ -427,7 +432,7 @@ class Protocol:
         view = BackboneView(copy.deepcopy(ir.model), self.manager)
 
         def step(item, forward):
-            return view.training_loss(move_batch(item[0], self.device), self.F, forward=forward,
+            return view.training_loss(self.to_device(item[0]), self.F, forward=forward,
                                       reduce=self.engine.reduce())
 
         self.fit_stage(name, [view.model], step, self.finetune_batches(seed), self.cfg["fsn"]["epochs"],
@@ -454,12 +459,12 @@ class Protocol:
         def prepare():  # the APM is pre-trained (it only routes agents when fsn.route is "apm"); one batch tells
             # which of the backbone's parameters FSN's objective reaches (those after the decoder it does not)
             probe, probe_labels, _ = next(iter(self.finetune_batches(seed, labels)(0)))
-            fsn_model.prepare_training(batch=move_batch(probe, self.device), labels=probe_labels.to(self.device),
+            fsn_model.prepare_training(batch=self.to_device(probe), labels=probe_labels.to(self.device),
                                        **options)
 
         def step(item, forward):
             batch, batch_labels, _ = item
-            return forward(move_batch(batch, self.device), labels=batch_labels.to(self.device), mode="loss",
+            return forward(self.to_device(batch), labels=batch_labels.to(self.device), mode="loss",
                            reduce=self.engine.reduce(), **options)
 
         self.fit_stage(name, [model, fsn], step, self.finetune_batches(seed, labels), epochs or cfg["epochs"], self.finetune_lr(),
@@ -667,6 +672,10 @@ class Protocol:
     def run(self) -> dict | None:
         """Run (or finish) every stage; return the results also written to ``results.json`` (rank 0;
         None on the other ranks of a data-parallel run)."""
+        with default_dtype(self.dtype):  # models are built in the run's dtype
+            return self._run_stages()
+
+    def _run_stages(self) -> dict | None:
         if self.cfg["strategies"]:
             return run_comparison(self)
         self.stage_data()
@@ -683,6 +692,10 @@ class Protocol:
         With ``test`` (a split without futures) no metric can be computed: it writes every FSN model's
         adaptive predictions in the city frame instead (:meth:`_write_predictions`).
         """
+        with default_dtype(self.dtype):
+            return self._evaluate_split(data, map_dir, data_format, name, test)
+
+    def _evaluate_split(self, data: Path, map_dir: Path, data_format: str, name: str, test: bool) -> Path:
         unfinished = [stage for stage, entry in self.manifest.data["stages"].items() if entry.get("status") != "done"]
         if unfinished or not self.manifest.done("eval"):
             raise ConfigError(f"{self.run_dir}: the run is not finished (stage {(unfinished or ['eval'])[0]}); "
