@@ -51,6 +51,7 @@ DEFAULTS: dict[str, Any] = {
     "train": {
         "epochs": 8,
         "batch_size": 32,
+        "accumulate": 1,  # micro-batches per optimizer step: batch_size is cut into this many, gradients summed
         "lr": 5.0e-4,
         "weight_decay": 1.0e-4,
         "grad_clip": 5.0,
@@ -144,7 +145,7 @@ RULES: dict[str, Callable[[Any], str | None]] = {
     "data.max_train": _number(int, 1, optional=True), "data.max_val": _number(int, 1, optional=True),
     "data.lenient": _flag, "data.in_memory": _flag, "data.workers": _number(int, 1),
     "horizons.future": _number(int, 1),
-    "train.epochs": _number(int, 1), "train.batch_size": _number(int, 1), "train.lr": _number(float, 0, above=True),
+    "train.epochs": _number(int, 1), "train.batch_size": _number(int, 1), "train.accumulate": _number(int, 1), "train.lr": _number(float, 0, above=True),
     "train.weight_decay": _number(float, 0), "train.grad_clip": _number(float, 0, above=True, optional=True),
     "train.num_workers": _number(int, 0), "train.devices": _number(int, 1),
     "train.num_nodes": _number(int, 1),

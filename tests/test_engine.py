@@ -40,6 +40,41 @@ def test_ranks_take_slices_of_the_global_batches():
         ShardedBatches(2, 4, seed=0, rank=0, world=3)
 
 
+def test_micro_batches_of_one_process_are_the_slices_the_ranks_take():
+    for size in (37, 40, 9):
+        ranks = [list(ShardedBatches(size, 4, seed=5, rank=r, world=2)) for r in (0, 1)]
+        micro = list(ShardedBatches(size, 8, seed=5, accumulate=2))
+        assert micro == [part for pair in zip(*ranks) for part in pair]
+        four = [list(ShardedBatches(size, 4, seed=5, rank=r, world=2, accumulate=2)) for r in (0, 1)]
+        assert sorted(i for parts in four for part in parts for i in part) == list(range(size))
+        assert all(len(part) > 0 for parts in four for part in parts) and len(four[0]) == len(four[1])
+    with pytest.raises(ValueError, match="3 samples cannot be shared by 2 processes x 2 micro-batches"):
+        ShardedBatches(3, 4, seed=0, world=2, accumulate=2)
+
+
+def test_micro_batches_sum_gradients_and_take_means_over_the_whole_step():
+    from fsn_plugin.protocol.engine import Engine
+
+    engine, weight = Engine(accumulate=2), torch.nn.Parameter(torch.tensor(2.0, dtype=torch.float64))
+    reduce = engine.reduce()
+
+    def step(item, forward):  # a mean over the step's items, as the protocol's losses take it
+        values = torch.tensor(item, dtype=torch.float64)
+        summed = reduce(torch.tensor([float(len(item)), 1.0], dtype=torch.float64))
+        loss = (forward * values).sum() * summed[1] / summed[0]
+        return {"total": loss, "items": summed[0]}
+    terms = engine.step(step, [[1.0, 2.0, 3.0], [4.0]], weight)
+    assert weight.grad.item() == pytest.approx(10 / 4) and terms["total"].item() == pytest.approx(2 * 10 / 4)
+    assert terms["items"].item() == 4  # every micro-batch saw the step's total count
+
+    def uneven(item, forward):
+        for _ in item:
+            reduce(torch.ones(1))
+        return {"total": forward * 1.0}
+    with pytest.raises(RuntimeError, match="micro-batches of one step reduced different values"):
+        engine.step(uneven, [[1.0], [1.0, 2.0]], weight)
+
+
 def test_blocks_partition_the_samples_in_rank_order():
     from types import SimpleNamespace
 
@@ -54,6 +89,7 @@ def test_blocks_partition_the_samples_in_rank_order():
     ("train.strategy=fsdp", "'train.strategy' must be one of"),
     ("train.precision=8", "'train.precision' must be one of"),
     ("train.devices=0", "train.devices"),
+    ("train.accumulate=0", "'train.accumulate' must be a positive integer"),
     ("train.loggers=[wandb]", "train.loggers"),
 ])
 def test_bad_engine_keys_name_the_key(synthetic_data, tmp_path, override, message):
@@ -122,6 +158,18 @@ def test_two_processes_give_the_table_of_one_with_the_doubled_batch(runs):
     manifest = json.loads((runs / "two" / "manifest.json").read_text())
     assert manifest["config"]["train"]["devices"] == 2
     assert {"ir", "labels", "irft_s0", "fsn_frechet_kl_s0", "eval"} <= set(manifest["stages"])
+
+
+def test_one_process_with_two_micro_batches_is_the_two_processes_bit_for_bit(runs, synthetic_data, tmp_path):
+    # train.accumulate=2 cuts each batch of 16 into the slices the two ranks of batch 8 take, sums the two
+    # gradients and takes every mean over the 16: the arithmetic of the two processes, without them
+    finish(launch(micro_config(synthetic_data, tmp_path, "acc"), "-o", "train.accumulate=2"))
+    two, acc = (np.load(path / "per_agent.npz") for path in (runs / "two", tmp_path / "acc"))
+    assert two.files == acc.files and len(two.files) > 10
+    for key in two.files:
+        assert np.array_equal(acc[key], two[key], equal_nan=True), key
+    assert not all(np.array_equal(np.load(runs / "one" / "per_agent.npz")[key], two[key], equal_nan=True)
+                   for key in two.files)  # unlike one process with the plain batch of 16
 
 
 def test_at_precision_64_the_two_agree_to_float64_rounding(synthetic_data, tmp_path):

@@ -14,6 +14,11 @@ Under N processes (``train.devices``):
 - every rank seeds torch from the run seed, the stage and the epoch, as one process does: ranks differ
   only in their data (dropout draws of one rank are not those of a single process on the joined batch);
 - loss logs are sums over ranks of per-rank sums, divided once (never a mean of means).
+
+With ``train.accumulate`` = m, each rank computes its share of a global batch as m micro-batches
+(:meth:`Engine.step`): their gradients are summed before the optimizer step and every loss mean is still
+taken over the global batch, so one process with batch m·b and m micro-batches does the arithmetic of m
+processes with batch b (bit for bit, for m = 2), with less memory than one batch of m·b.
 """
 from __future__ import annotations
 
@@ -51,8 +56,11 @@ class Engine:
     """The processes a training runs on: ``Engine()`` is this process alone; :meth:`launch` starts
     Fabric's (one or N ranks) and runs a function in each."""
 
-    def __init__(self, fabric: Any = None) -> None:
+    def __init__(self, fabric: Any = None, accumulate: int = 1) -> None:
         self.fabric = fabric
+        self.accumulate = accumulate  # micro-batches per optimizer step on each rank
+        self._counted: list[Tensor] | None = None  # the counting pass of an accumulated step records here
+        self._totals: list[Tensor] | None = None  # ... and its training pass reads the step's totals here
 
     @staticmethod
     def fabric_options(config: dict) -> dict:
@@ -109,8 +117,68 @@ class Engine:
         return self.fabric.all_reduce(values.clone(), reduce_op="sum")
 
     def reduce(self) -> Callable[[Tensor], Tensor] | None:
-        """The ``reduce`` argument of the losses (None under one process: their means are already global)."""
-        return self.all_sum if self.world > 1 else None
+        """The ``reduce`` argument of the losses: their item counts summed over the ranks and the
+        micro-batches of the step (None under one process without micro-batches: the means are global)."""
+        return self._reduce if self.world > 1 or self.accumulate > 1 else None
+
+    def _reduce(self, values: Tensor) -> Tensor:
+        if self._counted is not None:
+            self._counted.append(values.detach().clone())
+            return values
+        if self._totals is not None:
+            return self._totals.pop(0)
+        return self.all_sum(values)
+
+    def step(self, step: Callable[[Any, nn.Module], dict[str, Tensor]], micro: list, forward: nn.Module,
+             ) -> dict[str, Tensor]:
+        """Forward and backward one optimizer step's ``micro``-batches (``accumulate`` of them): the loss
+        terms of the step, each this rank's share of the global batch's mean scaled by the world size (as
+        one batch gives them).
+
+        With several micro-batches, a pass without gradients first records each one's item counts (the
+        values its losses reduce; torch's RNG is restored after it, so dropout draws what it would
+        without the pass, while batch-norm running statistics would see each micro-batch twice); then
+        each micro-batch's losses take the step's totals, summed over micro-batches and ranks, and its
+        backward adds its gradient (all-reduced at the last one only).
+        """
+        if len(micro) == 1:
+            terms = step(micro[0], forward)
+            self.backward(terms["total"])
+            return terms
+        counted = []
+        cuda = [self.device] if self.device is not None and self.device.type == "cuda" else []
+        try:
+            with torch.no_grad(), torch.random.fork_rng(devices=cuda):
+                for item in micro:
+                    self._counted = []
+                    step(item, forward)
+                    counted.append(self._counted)
+        finally:
+            self._counted = None
+        if len({tuple(tuple(t.shape) for t in calls) for calls in counted}) > 1:
+            raise RuntimeError("micro-batches of one step reduced different values (a loss's reduce calls "
+                               "must not depend on the batch)")
+        local = [sum(calls[i] for calls in counted) for i in range(len(counted[0]))]
+        sizes = [len(t) for t in local]
+        summed = self.all_sum(torch.cat(local)).split(sizes) if local else []
+        combined: dict[str, Tensor] = {}
+        try:
+            for k, item in enumerate(micro):
+                self._totals = list(summed)
+                with self._without_sync(forward, k < len(micro) - 1):
+                    terms = step(item, forward)
+                    self.backward(terms["total"] / len(micro))
+                for key, value in terms.items():
+                    combined[key] = combined.get(key, 0.0) + value.detach() / len(micro)
+        finally:
+            self._totals = None
+        return combined
+
+    def _without_sync(self, forward: nn.Module, skip: bool):
+        """Fabric's ``no_backward_sync`` (gradients not all-reduced) while ``skip``; a plain block otherwise."""
+        if self.fabric is None or self.world == 1 or not skip:
+            return contextlib.nullcontext()
+        return self.fabric.no_backward_sync(forward)
 
     # ------------------------------------------------------------------ training
 
@@ -154,7 +222,7 @@ class Engine:
         return [item for part in self.gather(mine) for item in part]
 
     def batches(self, size: int, batch_size: int, seed: int) -> ShardedBatches:
-        return ShardedBatches(size, batch_size, seed, self.rank, self.world)
+        return ShardedBatches(size, batch_size, seed, self.rank, self.world, self.accumulate)
 
     @contextlib.contextmanager
     def main_first(self) -> Iterator[bool]:
@@ -170,23 +238,27 @@ def _run_on_rank(fabric: Any, main: Callable[..., Any], *args: Any) -> Any:
 
 
 class ShardedBatches(torch.utils.data.Sampler):
-    """This rank's batches of one shuffled epoch: rank r takes slice r of each global batch of
-    ``batch_size`` x world samples, so N ranks with batch b see together what one process sees with
-    batch N·b.
+    """This rank's micro-batches of one shuffled epoch: each global batch of ``batch_size`` x world
+    samples is cut into world x ``accumulate`` even slices, and rank r takes slices r·accumulate ..
+    (r + 1)·accumulate - 1, in order. So N ranks with batch b see together what one process sees with
+    batch N·b, and one process with ``accumulate`` = N cuts its batch into the slices the N ranks take.
 
     The order is the one ``DataLoader(shuffle=True, generator=torch.Generator().manual_seed(seed))``
     gives (the loader draws one int64 for its workers' seed from the generator, then the sampler
-    permutes), so one process keeps the order it had before this class. The last global batch is split
-    evenly across ranks; one smaller than the world size joins the batch before it (no rank gets none).
+    permutes), so one process keeps the order it had before this class. A last global batch smaller
+    than the number of slices joins the batch before it (no slice is empty).
 
     Yields lists of sample indices (a ``batch_sampler``); pass the same seeded generator to the
     DataLoader so that its own draw leaves the global RNG alone.
     """
 
-    def __init__(self, size: int, batch_size: int, seed: int, rank: int = 0, world: int = 1) -> None:
-        if size < world:
-            raise ValueError(f"{size} samples cannot be shared by {world} processes (each needs one)")
+    def __init__(self, size: int, batch_size: int, seed: int, rank: int = 0, world: int = 1,
+                 accumulate: int = 1) -> None:
+        if size < world * accumulate:
+            raise ValueError(f"{size} samples cannot be shared by {world} processes x {accumulate} micro-batches "
+                             "(each needs one)")
         self.size, self.batch_size, self.seed, self.rank, self.world = size, batch_size, seed, rank, world
+        self.accumulate = accumulate
 
     def _global_batches(self) -> list[list[int]]:
         generator = torch.Generator().manual_seed(self.seed)
@@ -194,17 +266,16 @@ class ShardedBatches(torch.utils.data.Sampler):
         order = torch.randperm(self.size, generator=generator).tolist()
         step = self.batch_size * self.world
         batches = [order[i: i + step] for i in range(0, self.size, step)]
-        if len(batches) > 1 and len(batches[-1]) < self.world:
+        if len(batches) > 1 and len(batches[-1]) < self.world * self.accumulate:
             batches[-2:] = [batches[-2] + batches[-1]]
         return batches
 
     def __iter__(self) -> Iterator[list[int]]:
+        slices = self.world * self.accumulate
         for batch in self._global_batches():
-            if self.world == 1:
-                yield batch
-                continue
-            share = len(batch) / self.world  # an even split: every slice but the last partial batch's is batch_size
-            yield batch[round(self.rank * share): round((self.rank + 1) * share)]
+            share = len(batch) / slices  # an even split: every slice of a full batch has batch_size / accumulate
+            for part in range(self.rank * self.accumulate, (self.rank + 1) * self.accumulate):
+                yield batch[round(part * share): round((part + 1) * share)]
 
     def __len__(self) -> int:
-        return len(self._global_batches())
+        return len(self._global_batches()) * self.accumulate

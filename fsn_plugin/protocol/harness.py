@@ -91,8 +91,10 @@ class Harness:
                            seed=seed, module=module, prepare=prepare, after_backward=after_backward)
 
     def reduce_mean(self, value: Tensor) -> Tensor:
-        engine = self.protocol.engine
-        return engine.all_sum(value.reshape(1).double())[0] / engine.world if engine.world > 1 else value
+        if self.reduce is None:
+            return value
+        summed = self.reduce(torch.cat([value.detach().reshape(1).double(), value.new_ones(1, dtype=torch.float64)]))
+        return summed[0] / summed[1]
 
     # ------------------------------------------------------------------ observation length
 
@@ -114,11 +116,10 @@ class Harness:
         return draws[scene.cpu()].to(scene.device)
 
     def global_mean(self, total: Tensor, count: int) -> Tensor:
-        engine = self.protocol.engine
-        if engine.world == 1:
+        if self.reduce is None:
             return total / max(count, 1)
-        counted = engine.all_sum(torch.tensor([float(count)], dtype=torch.float64, device=total.device))[0]
-        return total * engine.world / counted.clamp(min=1).to(total.dtype)
+        summed = self.reduce(torch.tensor([float(count), 1.0], dtype=torch.float64, device=total.device))
+        return total * summed[1].to(total.dtype) / summed[0].clamp(min=1).to(total.dtype)
 
     # ------------------------------------------------------------------ FSN
 

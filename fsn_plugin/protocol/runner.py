@@ -31,7 +31,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from fsn_plugin.baselines import constant_velocity
-from fsn_plugin.config import ConfigError, eval_metrics
+from fsn_plugin.config import DEFAULTS, ConfigError, eval_metrics
 from fsn_plugin.data.cache import SceneCache, make_reader, prepare
 from fsn_plugin.horizons import round_up
 from fsn_plugin.io import atomic_torch_save, atomic_write_json, load_checkpoint
@@ -114,7 +114,9 @@ class Protocol:
         return protocol
 
     def _setup(self, config: dict, quiet: bool, run_dir: Path, engine: Engine) -> None:
-        self.cfg, self.quiet, self.engine = config, quiet, engine
+        self.cfg, self.quiet = config, quiet
+        train = {**DEFAULTS["train"], **config["train"]}  # a finished run's config may predate a key
+        self.engine = Engine(engine.fabric, accumulate=train["accumulate"])
         self.manager = AdapterManager(config["adapter"], required=RETROFIT_HOOKS + PROTOCOL_HOOKS)
         defaults = self.manager.hook.fsn_model_options()
         unknown = sorted(set(config["model"]) - set(defaults))
@@ -123,7 +125,7 @@ class Protocol:
                               f"(its options: {', '.join(sorted(defaults))})")
         self.options = {**defaults, **config["model"], "future_steps": config["horizons"]["future"]}
         self.device = engine.device or torch.device(config["device"])
-        self.dtype = precision_dtype(config["train"]["precision"])
+        self.dtype = precision_dtype(train["precision"])
         self.F = config["horizons"]["future"]
         self.seed = config["seed"]
         self.seeds = config["seeds"] or [config["seed"]]

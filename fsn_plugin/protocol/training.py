@@ -53,7 +53,8 @@ def fit(stage: str, modules: list[nn.Module], step: Callable[[object, nn.Module]
         step: ``step(batch, forward) -> {"total": loss, ...}``, where ``forward`` is ``module`` as the
             engine wraps it (its DDP wrapper under N processes): the step must call it, not the module.
             Every entry is averaged into the epoch log.
-        batches: ``batches(epoch)`` yields this rank's batches of the epoch (shuffled with its own generator).
+        batches: ``batches(epoch)`` yields this rank's batches of the epoch (shuffled with its own
+            generator), ``engine.accumulate`` micro-batches per optimizer step (:meth:`Engine.step`).
         checkpoint: where the final weights go; ``<checkpoint>.partial`` holds the epoch state.
         module: the module ``step`` runs, holding every trained parameter (default: ``modules[0]``).
         engine: the processes (default: this one alone); only its rank 0 writes, every rank reads.
@@ -85,10 +86,11 @@ def fit(stage: str, modules: list[nn.Module], step: Callable[[object, nn.Module]
             trained.train()
         began, sums, count = time.perf_counter(), {}, 0
         epoch_batches = batches(epoch)
-        for batch in progress_bar(epoch_batches, desc=f"{stage} {epoch + 1}/{epochs}", enabled=progress, leave=False):
-            terms = step(batch, forward)
+        steps = len(epoch_batches) // engine.accumulate
+        loader = iter(epoch_batches)
+        for _ in progress_bar(range(steps), desc=f"{stage} {epoch + 1}/{epochs}", enabled=progress, leave=False):
             optimizer.zero_grad(set_to_none=True)
-            engine.backward(terms["total"])
+            terms = engine.step(step, [next(loader) for _ in range(engine.accumulate)], forward)
             if after_backward is not None:
                 after_backward(terms)
             if grad_clip:
@@ -99,7 +101,7 @@ def fit(stage: str, modules: list[nn.Module], step: Callable[[object, nn.Module]
             scalars = dict(zip(terms, values.tolist()))
             for logger in loggers:
                 logger.log_metrics({f"{stage}/{key}": value for key, value in scalars.items()},
-                                   step=epoch * len(epoch_batches) + count)
+                                   step=epoch * steps + count)
             for key, value in scalars.items():
                 sums[key] = sums.get(key, 0.0) + value
             count += 1

@@ -72,13 +72,14 @@ class Harness(Protocol):
         uniform draw in ``low..history_steps``, the same for a sample, ``draw`` and epoch on any rank."""
 
     def global_mean(self, total: Tensor, count: int) -> Tensor:
-        """``total / count`` over the global batch: this rank's sum of ``count`` items, scaled so that
-        the mean DDP takes of the ranks' gradients is the one of the global mean (itself in one process)."""
+        """``total / count`` over the global batch: this rank's (micro-batch's) sum of ``count`` items,
+        scaled so that the mean DDP takes of the ranks' gradients is the one of the global mean (itself
+        in one process without micro-batches)."""
 
-    reduce: Callable[[Tensor], Tensor] | None  # the sum over ranks a loss takes (None in one process)
+    reduce: Callable[[Tensor], Tensor] | None  # the sum over ranks and micro-batches a loss takes (or None)
 
     def reduce_mean(self, value: Tensor) -> Tensor:
-        """The mean of a per-rank scalar over the ranks of a data-parallel training (itself in one process)."""
+        """The mean of a per-rank (per-micro-batch) scalar over the ranks and micro-batches of a step."""
 
     def fsn_on(self, base: BackboneView, prefix: str, seed: int) -> tuple[Any, Any]:
         """FSN's stages on ``base`` (labels, the APM, the bank fine-tuned with KL for ``compare.epochs``):
