@@ -247,6 +247,9 @@ def _validate(config: dict) -> None:
         problem = rule(get(config, dotted))
         if problem:
             raise ConfigError(f"config: '{dotted}' {problem}, got {get(config, dotted)!r}")
+    if config["train"]["accumulate"] > config["train"]["batch_size"]:
+        raise ConfigError(f"config: 'train.accumulate' ({config['train']['accumulate']}) must not exceed "
+                          f"'train.batch_size' ({config['train']['batch_size']}): every micro-batch needs a sample")
     if config["eval"]["cv_window"] < 2:
         raise ConfigError(f"config: 'eval.cv_window' must be at least 2 observed steps, got {config['eval']['cv_window']}")
     _validate_seeds(config)

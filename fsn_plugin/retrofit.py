@@ -184,8 +184,8 @@ class FSNModel(nn.Module):
             return self.fsn.losses(batch, labels, **loss_options)
         raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
 
-    def prepare_training(self, train_apm: bool = False, batch: Any = None, labels: Tensor | None = None,
-                         **loss_options) -> FSNModel:
+    def prepare_training(self, train_apm: bool = False, batch: Any = None, labels: Tensor | None = None, *,
+                         probes: Sequence[tuple[Any, Tensor | None]] = (), **loss_options) -> FSNModel:
         """Freeze what FSN's objective gives no gradient: the backbone's own decoder (the bank replaces
         it) and, unless ``train_apm`` (``apm_weight > 0``), the pre-trained APM. DDP needs every
         trainable parameter to get a gradient (with routes ``label``/``apm`` a sub-decoder may get no
@@ -195,16 +195,20 @@ class FSNModel(nn.Module):
         once and every parameter it leaves without a gradient is frozen too: the backbone's modules after
         its decoder, which FSN's forward never reaches (HPNet's refinement stage). Their AdamW update would
         be skipped anyway; frozen, DDP does not wait for them. Under DDP a parameter stays trainable if
-        any rank's batch reached it (:func:`reached_on_any_rank`). Gradients are cleared afterwards.
+        any rank's batch reached it (:func:`reached_on_any_rank`); ``probes`` (``(batch, labels)`` pairs,
+        the micro-batches of a step) probe several batches, a parameter reached by any stays trainable.
+        Gradients are cleared afterwards.
         """
         self.fsn.backbone.decoder.requires_grad_(False)
         self.fsn.apm.requires_grad_(train_apm)
-        if batch is not None:
+        probes = list(probes) + ([(batch, labels)] if batch is not None else [])
+        if probes:
             trainable = [p for p in self.parameters() if p.requires_grad]
             kept = [p.grad for p in trainable]
             for p in trainable:
                 p.grad = None
-            self(batch, labels=labels, mode="loss", **loss_options)["total"].backward()
+            for probe, probe_labels in probes:
+                self(probe, labels=probe_labels, mode="loss", **loss_options)["total"].backward()
             reached = reached_on_any_rank(torch.tensor([p.grad is not None for p in trainable]))
             for p, grad, used in zip(trainable, kept, reached.tolist()):
                 if not used:

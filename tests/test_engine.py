@@ -67,6 +67,23 @@ def test_micro_batches_sum_gradients_and_take_means_over_the_whole_step():
     assert weight.grad.item() == pytest.approx(10 / 4) and terms["total"].item() == pytest.approx(2 * 10 / 4)
     assert terms["items"].item() == 4  # every micro-batch saw the step's total count
 
+    # LaKD's masking strength: the step's global regression loss, from the combined terms after backward
+    from types import SimpleNamespace
+
+    from fsn_plugin.protocol.harness import Harness
+
+    def regression(item, forward):
+        values, counts = torch.tensor(item, dtype=torch.float64), torch.tensor([float(len(item)), 1.0], dtype=torch.float64)
+        summed = counts if reduce is None else reduce(counts)  # one process, one batch: no reduce
+        reg = forward * values.sum() * summed[1] / summed[0]
+        return {"total": reg, "reg": reg}
+    micro = [[1.0] * 10, [3.0] * 30]  # micro-batch means 1 and 3, the step's mean 2.5
+    for engine_, items in ((engine, micro), (Engine(), [micro[0] + micro[1]])):
+        reduce = engine_.reduce()
+        terms = engine_.step(regression, items, torch.nn.Parameter(torch.tensor(1.0, dtype=torch.float64)))
+        assert Harness.reduce_mean(SimpleNamespace(reduce=reduce), terms["reg"]).item() == pytest.approx(2.5)
+    reduce = engine.reduce()
+
     def uneven(item, forward):
         for _ in item:
             reduce(torch.ones(1))
@@ -90,6 +107,7 @@ def test_blocks_partition_the_samples_in_rank_order():
     ("train.precision=8", "'train.precision' must be one of"),
     ("train.devices=0", "train.devices"),
     ("train.accumulate=0", "'train.accumulate' must be a positive integer"),
+    ("train.accumulate=17", "'train.accumulate' \\(17\\) must not exceed 'train.batch_size' \\(16\\)"),
     ("train.loggers=[wandb]", "train.loggers"),
 ])
 def test_bad_engine_keys_name_the_key(synthetic_data, tmp_path, override, message):
@@ -191,7 +209,7 @@ def test_at_precision_64_the_two_agree_to_float64_rounding(synthetic_data, tmp_p
 def test_the_default_dtype_is_the_runs_only_inside_it():
     from fsn_plugin.protocol.engine import default_dtype, precision_dtype
 
-    assert precision_dtype("64") == torch.float64 and precision_dtype("bf16-mixed") == torch.float32
+    assert precision_dtype("64") == torch.float64 and precision_dtype("bf16-mixed") is None
     with pytest.raises(RuntimeError, match="inside"):
         with default_dtype(torch.float64):
             assert torch.ones(1).dtype == torch.float64

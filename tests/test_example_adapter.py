@@ -92,3 +92,6 @@ def test_batches_move_and_cast_to_the_runs_dtype(example_batch):
             return self
     with pytest.raises(TypeError, match="cannot cast a batch of type Opaque to torch.float64: it has no apply"):
         move_batch(Opaque(), "cpu", torch.float64)
+    from fsn_plugin.protocol.engine import precision_dtype
+    opaque = Opaque()
+    assert move_batch(opaque, "cpu", precision_dtype("32")) is opaque  # only precision 64 casts

@@ -124,6 +124,18 @@ def test_cut_distances_score_each_batch_at_its_own_cut(backend):
                 assert out[c, n, k].item() == pytest.approx(want, rel=0, abs=1e-12)
 
 
+def test_cut_distances_broadcast_a_truth_with_more_leading_dimensions():
+    g = torch.Generator().manual_seed(9)
+    x, y = [walks(g, 3, 6, 2) for _ in range(4)], walks(g, 4, 3, 6, 2)  # x [K, T, 2] per cut, y [C=4, K, T, 2]
+    mask = torch.rand(4, 3, 6, generator=g) > 0.2
+    mask[..., 0] = True
+    cuts = [3, 4, 5, 6]
+    numba, torch_ = (frechet_cut_distances(x, y, mask, cuts, backend=b) for b in ("auto", "torch"))
+    assert numba.shape == torch_.shape == (4, 4, 3) and torch.allclose(numba, torch_, rtol=0, atol=1e-12)
+    truth = y[2, 1, :4][mask[2, 1, :4]]
+    assert numba[1, 2, 1].item() == pytest.approx(brute_force(x[1][1, :4].numpy(), truth.numpy()), abs=1e-12)
+
+
 def test_cut_distances_bad_input():
     x, y = [torch.zeros(3, 4, 2), torch.zeros(3, 6, 2)], torch.zeros(3, 6, 2)
     with pytest.raises(ValueError, match="one curve batch per cut, got 2 and 1"):

@@ -1,5 +1,6 @@
 """Contract v2 on a two-stage model shaped like HPNet (adapters/fsn_example/two_stage.py): tokens reduced to
 the latent, a decoder that attends across agents, probabilities, a post-processed output, its own warm start."""
+import copy
 import dataclasses
 
 import pytest
@@ -100,3 +101,16 @@ def test_prepare_training_on_a_batch_freezes_the_stage_after_the_decoder(model, 
     terms = fsn(example_batch, labels=labels, mode="loss", route="all", lambda_kl=0.5)
     terms["total"].backward()
     assert all(p.grad is not None for p in fsn.parameters() if p.requires_grad)  # what DDP needs
+
+
+def test_prepare_training_keeps_what_any_probe_reaches(model, example_batch):
+    # route "label": a batch reaches only its agents' label sub-decoders; the micro-batches of one step
+    # are probed together, so a sub-decoder reached by any of them stays trainable
+    def trainable_bank(probes):
+        fsn = retrofit(copy.deepcopy(model), "example_two_stage", HORIZONS).train()
+        fsn.prepare_training(probes=probes, route="label", lambda_kl=0.0)
+        return {int(h) for h, sub in fsn.fsn.bank.decoders.items() if any(p.requires_grad for p in sub.parameters())}
+    agents = retrofit(copy.deepcopy(model), "example_two_stage", HORIZONS).fsn.backbone.targets(example_batch).future.shape[0]
+    ten, twenty = (torch.full((agents,), f) for f in (10, 20))
+    assert trainable_bank([(example_batch, ten)]) == {10}
+    assert trainable_bank([(example_batch, ten), (example_batch, twenty)]) == {10, 20}

@@ -79,8 +79,9 @@ def bench_precision(adapter: str = "hivt", device: str = "cpu", steps: int | Non
     batches = av1_train_batches(manager, options, count, size)
     torch.manual_seed(0)
     labeller = fsn_plugin.retrofit(manager.hook.fsn_build_model(options=options, horizon=options["future_steps"]),
-                                   adapter=adapter, horizons=HORIZONS)
-    labels = [fsn_plugin.batch_labels(labeller.fsn.backbone, b, HORIZONS) for b in batches]
+                                   adapter=adapter, horizons=HORIZONS).eval()
+    with torch.no_grad():
+        labels = [fsn_plugin.batch_labels(labeller.fsn.backbone, b, HORIZONS) for b in batches]
     steps = steps or (1 if quick else 40)
     warmup = 1 if quick else 5
     precisions = ("32-true", "bf16-mixed") + (("16-mixed",) if device == "cuda" else ())

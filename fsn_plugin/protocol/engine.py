@@ -35,17 +35,18 @@ ACCELERATORS = ("auto", "cpu", "cuda", "gpu")
 _FABRIC_PRECISION = {"32": "32-true", "64": "64-true", "bf16-mixed": "bf16-mixed", "16-mixed": "16-mixed"}
 
 
-def precision_dtype(precision: str) -> torch.dtype:
-    """The dtype of a run's parameters and batches for ``train.precision``: float64 under ``64``
-    (Fabric's ``64-true``), float32 otherwise (the mixed precisions cast inside autocast)."""
-    return torch.float64 if str(precision) == "64" else torch.float32
+def precision_dtype(precision: str) -> torch.dtype | None:
+    """The dtype ``train.precision`` casts a run's parameters and batches to: float64 under ``64``
+    (Fabric's ``64-true``); None otherwise (models and batches as built; mixed precisions autocast)."""
+    return torch.float64 if str(precision) == "64" else None
 
 
 @contextlib.contextmanager
-def default_dtype(dtype: torch.dtype) -> Iterator[None]:
-    """torch's default dtype set to ``dtype`` inside the block (models built there take it), restored after."""
+def default_dtype(dtype: torch.dtype | None) -> Iterator[None]:
+    """torch's default dtype set to ``dtype`` inside the block (models built there take it), restored
+    after; None leaves it alone."""
     before = torch.get_default_dtype()
-    torch.set_default_dtype(dtype)
+    torch.set_default_dtype(dtype or before)
     try:
         yield
     finally:

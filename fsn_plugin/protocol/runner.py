@@ -137,7 +137,7 @@ class Protocol:
     # ------------------------------------------------------------------ helpers
 
     def to_device(self, batch):
-        """A backbone batch on this run's device, its floating-point tensors in the run's dtype."""
+        """A backbone batch on this run's device (its floating-point tensors cast under ``train.precision: 64``)."""
         return move_batch(batch, self.device, self.dtype)
 
     def log(self, message: str) -> None:
@@ -458,11 +458,11 @@ class Protocol:
         fsn.apm.load_state_dict(pretrained_apm.state_dict())
         options = {"route": cfg["route"], "lambda_kl": lambda_kl, "temperature": cfg["temperature"]}
 
-        def prepare():  # the APM is pre-trained (it only routes agents when fsn.route is "apm"); one batch tells
-            # which of the backbone's parameters FSN's objective reaches (those after the decoder it does not)
-            probe, probe_labels, _ = next(iter(self.finetune_batches(seed, labels)(0)))
-            fsn_model.prepare_training(batch=self.to_device(probe), labels=probe_labels.to(self.device),
-                                       **options)
+        def prepare():  # the APM is pre-trained (it only routes agents when fsn.route is "apm"); the first
+            # step's batches tell which of the backbone's parameters FSN's objective reaches (not those after the decoder)
+            first = iter(self.finetune_batches(seed, labels)(0))
+            probes = [(self.to_device(b), y.to(self.device)) for b, y, _ in (next(first) for _ in range(self.engine.accumulate))]
+            fsn_model.prepare_training(probes=probes, **options)
 
         def step(item, forward):
             batch, batch_labels, _ = item

@@ -61,7 +61,8 @@ def fit(stage: str, modules: list[nn.Module], step: Callable[[object, nn.Module]
         loggers: Lightning loggers (``log_metrics(metrics, step)``): one scalar per loss term per step,
             the mean over the global batch.
         after_backward: ``after_backward(terms)`` runs between the backward pass (gradients all-reduced)
-            and gradient clipping: a strategy that edits gradients (LaKD's soft-masking) does it there.
+            and gradient clipping, with the step's terms (entries it adds are logged too): a strategy that
+            edits gradients (LaKD's soft-masking) does it there.
 
     Returns:
         The per-epoch mean of every loss term.
@@ -87,6 +88,9 @@ def fit(stage: str, modules: list[nn.Module], step: Callable[[object, nn.Module]
         began, sums, count = time.perf_counter(), {}, 0
         epoch_batches = batches(epoch)
         steps = len(epoch_batches) // engine.accumulate
+        if steps * engine.accumulate != len(epoch_batches):
+            raise ValueError(f"[{stage}] {len(epoch_batches)} batches are not whole steps of {engine.accumulate} "
+                             "micro-batches (a distributed stage's loader must come from Engine.batches)")
         loader = iter(epoch_batches)
         for _ in progress_bar(range(steps), desc=f"{stage} {epoch + 1}/{epochs}", enabled=progress, leave=False):
             optimizer.zero_grad(set_to_none=True)

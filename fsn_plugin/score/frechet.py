@@ -280,9 +280,12 @@ def _cuts_padded(x: Sequence[Tensor], y: Tensor, y_mask: Tensor | None, cuts: Se
                  backend: str) -> Tensor:
     """:func:`frechet_cut_distances` on any backend: the cut curves stacked, zero padded, [C, ..., T, d]."""
     steps, dims = max(cuts), x[0].shape[-1]
-    padded = x[0].new_empty(len(x), *x[0].shape[:-2], steps, dims)
+    rank = max(x[0].dim(), y.dim())  # both to one rank first, so that the new leading C meets y's new 1
+    lead = (1,) * (rank - x[0].dim()) + tuple(x[0].shape[:-2])
+    y, y_mask = (None if t is None else t.reshape((1,) * (rank - y.dim() + 1) + tuple(t.shape)) for t in (y, y_mask))
+    padded = x[0].new_empty(len(x), *lead, steps, dims)
     for c, (curve, f) in enumerate(zip(x, cuts)):
-        padded[c, ..., :f, :] = curve[..., :f, :]
+        padded[c, ..., :f, :] = curve[..., :f, :].reshape(*lead, f, dims)
         padded[c, ..., f:, :] = 0.0
     cut = torch.as_tensor(cuts, device=y.device).reshape(-1, *[1] * (padded.dim() - 2))  # [C, 1.., 1]
     mask = None if y_mask is None else y_mask[..., :steps]

@@ -110,13 +110,13 @@ def lakd_step(harness: Harness, view: BackboneView, options: dict, mask: SoftMas
         kl = harness.global_mean(kl, sum(int(s.sum()) for s in students))  # over (student cut, agent) pairs
         reg = sum(t["reg"] for t in terms) / cuts
         cls = sum(t["cls"] for t in terms) / cuts
-        xi = SoftMask.xi(float(harness.reduce_mean(reg.detach())), options["gamma"]) if mask is not None else 0.0
-        return {"reg": reg, "cls": cls, "kl": kl, "total": reg + cls + options["lambda_kl"] * kl,
-                "xi": reg.new_tensor(xi).detach()}  # logged: the masking strength of the step
+        return {"reg": reg, "cls": cls, "kl": kl, "total": reg + cls + options["lambda_kl"] * kl}
 
-    def after_backward(terms):
+    def after_backward(terms):  # xi needs the step's global regression loss: known once all its micro-batches ran
+        xi = SoftMask.xi(float(harness.reduce_mean(terms["reg"].detach())), options["gamma"]) if mask is not None else 0.0
+        terms["xi"] = terms["reg"].new_tensor(xi)  # logged: the masking strength of the step
         if mask is not None:
-            mask.apply_(float(terms["xi"]))
+            mask.apply_(xi)
     return step, after_backward
 
 
