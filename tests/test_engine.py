@@ -53,35 +53,31 @@ def test_micro_batches_of_one_process_are_the_slices_the_ranks_take():
 
 
 def test_micro_batches_sum_gradients_and_take_means_over_the_whole_step():
+    from types import SimpleNamespace
+
     from fsn_plugin.protocol.engine import Engine
+    from fsn_plugin.protocol.harness import Harness
+
+    def mean_step(reduce):
+        def step(item, forward):  # a mean over the step's items, as the protocol's losses take it
+            values, counts = torch.tensor(item, dtype=torch.float64), torch.tensor([float(len(item)), 1.0], dtype=torch.float64)
+            summed = counts if reduce is None else reduce(counts)  # one process, one batch: no reduce
+            loss = forward * values.sum() * summed[1] / summed[0]
+            return {"total": loss, "reg": loss, "items": summed[0]}
+        return step
 
     engine, weight = Engine(accumulate=2), torch.nn.Parameter(torch.tensor(2.0, dtype=torch.float64))
-    reduce = engine.reduce()
-
-    def step(item, forward):  # a mean over the step's items, as the protocol's losses take it
-        values = torch.tensor(item, dtype=torch.float64)
-        summed = reduce(torch.tensor([float(len(item)), 1.0], dtype=torch.float64))
-        loss = (forward * values).sum() * summed[1] / summed[0]
-        return {"total": loss, "items": summed[0]}
-    terms = engine.step(step, [[1.0, 2.0, 3.0], [4.0]], weight)
+    terms = engine.step(mean_step(engine.reduce()), [[1.0, 2.0, 3.0], [4.0]], weight)
     assert weight.grad.item() == pytest.approx(10 / 4) and terms["total"].item() == pytest.approx(2 * 10 / 4)
     assert terms["items"].item() == 4  # every micro-batch saw the step's total count
 
     # LaKD's masking strength: the step's global regression loss, from the combined terms after backward
-    from types import SimpleNamespace
-
-    from fsn_plugin.protocol.harness import Harness
-
-    def regression(item, forward):
-        values, counts = torch.tensor(item, dtype=torch.float64), torch.tensor([float(len(item)), 1.0], dtype=torch.float64)
-        summed = counts if reduce is None else reduce(counts)  # one process, one batch: no reduce
-        reg = forward * values.sum() * summed[1] / summed[0]
-        return {"total": reg, "reg": reg}
     micro = [[1.0] * 10, [3.0] * 30]  # micro-batch means 1 and 3, the step's mean 2.5
     for engine_, items in ((engine, micro), (Engine(), [micro[0] + micro[1]])):
         reduce = engine_.reduce()
-        terms = engine_.step(regression, items, torch.nn.Parameter(torch.tensor(1.0, dtype=torch.float64)))
+        terms = engine_.step(mean_step(reduce), items, torch.nn.Parameter(torch.tensor(1.0, dtype=torch.float64)))
         assert Harness.reduce_mean(SimpleNamespace(reduce=reduce), terms["reg"]).item() == pytest.approx(2.5)
+
     reduce = engine.reduce()
 
     def uneven(item, forward):

@@ -18,7 +18,7 @@ Under N processes (``train.devices``):
 With ``train.accumulate`` = m, each rank computes its share of a global batch as m micro-batches
 (:meth:`Engine.step`): their gradients are summed before the optimizer step and every loss mean is still
 taken over the global batch, so one process with batch m·b and m micro-batches does the arithmetic of m
-processes with batch b (bit for bit, for m = 2), with less memory than one batch of m·b.
+processes with batch b (bit for bit, for m = 2), holding one micro-batch's activations at a time.
 """
 from __future__ import annotations
 
