@@ -88,6 +88,22 @@ def test_micro_batches_sum_gradients_and_take_means_over_the_whole_step():
         engine.step(uneven, [[1.0], [1.0, 2.0]], weight)
 
 
+def test_fit_refuses_batches_that_are_not_whole_steps_of_micro_batches(tmp_path):
+    from fsn_plugin.protocol.engine import Engine
+    from fsn_plugin.protocol.training import fit
+
+    model = torch.nn.Linear(2, 1)
+    step = lambda item, forward: {"total": forward(item).sum()}  # noqa: E731
+    with pytest.raises(ValueError, match=r"\[toy\] 3 batches are not whole steps of 2 micro-batches"):
+        fit("toy", [model], step, lambda epoch: [torch.ones(1, 2)] * 3, epochs=1, lr=1e-3, weight_decay=0.0,
+            grad_clip=None, checkpoint=tmp_path / "toy.pt", seed=0, engine=Engine(accumulate=2), progress=False,
+            log=lambda message: None)
+    fit("toy", [model], step, lambda epoch: [torch.ones(1, 2)] * 4, epochs=1, lr=1e-3, weight_decay=0.0,
+        grad_clip=None, checkpoint=tmp_path / "toy.pt", seed=0, engine=Engine(accumulate=2), progress=False,
+        log=lambda message: None)
+    assert (tmp_path / "toy.pt").exists()
+
+
 def test_blocks_partition_the_samples_in_rank_order():
     from types import SimpleNamespace
 
