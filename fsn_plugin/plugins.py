@@ -58,10 +58,11 @@ class Registry:
         builtin = self._registrar(self.scores, "built-in scores (fsn_plugin.score.scores)", "fsn_register_scores")
         for name, score in BUILTIN_SCORES.items():
             builtin(name, score)
-        for hook, table in (("fsn_register_adapters", self.adapters), ("fsn_register_scores", self.scores),
-                            ("fsn_register_strategies", self.strategies)):
-            for impl in getattr(self.manager.hook, hook).get_hookimpls():
-                impl.function(register=self._registrar(table, impl.plugin_name, hook))
+        hook = self.manager.hook
+        for caller, table in ((hook.fsn_register_adapters, self.adapters), (hook.fsn_register_scores, self.scores),
+                              (hook.fsn_register_strategies, self.strategies)):
+            for impl in caller.get_hookimpls():  # one by one: each registration names its plugin
+                impl.function(register=self._registrar(table, impl.plugin_name, caller.name))
 
     @staticmethod
     def _registrar(table: dict[str, Registered], source: str, hook: str) -> Callable[[str, Any], None]:
@@ -142,6 +143,9 @@ def get_strategy(name: str) -> Any:
 
 def get_adapter(adapter: str | Any) -> Any:
     """An adapter instance: ``adapter`` is a registered name or already an adapter object."""
+    if isinstance(adapter, type):
+        raise PluginError(f"adapter: got the class {adapter.__name__}, not an instance; pass {adapter.__name__}() "
+                          "or a registered adapter name")
     if not isinstance(adapter, str):
         return adapter
     adapters = get_registry().adapters

@@ -104,8 +104,12 @@ class FlexiSteps(nn.Module):
         n = latent.shape[0]
         if horizon is None:
             return self.apm.predict(latent)
-        if isinstance(horizon, int):
+        if isinstance(horizon, int) and not isinstance(horizon, bool):
             return torch.full((n,), horizon, dtype=torch.long, device=latent.device)
+        if not isinstance(horizon, Tensor):
+            raise ValueError(f"horizon: expected None, an int or an [{n}] integer tensor of steps, got {horizon!r}")
+        if horizon.is_floating_point() or horizon.dtype == torch.bool:
+            raise ValueError(f"horizon: expected an integer tensor of steps, got dtype {horizon.dtype}")
         if horizon.shape != (n,):
             raise ValueError(f"horizon: expected an int or [{n}] tensor, got shape {tuple(horizon.shape)}")
         return horizon.to(latent.device, torch.long)

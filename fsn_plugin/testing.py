@@ -36,6 +36,14 @@ def _describe(value: Any) -> str:
     return type(value).__name__
 
 
+def _gap(a: Tensor, b: Tensor) -> float:
+    """The largest |a - b| where both are finite (inf where their shapes differ)."""
+    if a.shape != b.shape:
+        return float("inf")
+    both = torch.isfinite(a) & torch.isfinite(b)
+    return float((a - b).abs()[both].max()) if bool(both.any()) else 0.0
+
+
 def _close(a: Any, b: Any, atol: float = 1e-5) -> bool:
     """Same structure, tensors equal to ``atol``; other leaves (strings, numbers, None) equal."""
     if isinstance(a, Tensor) or isinstance(b, Tensor):
@@ -134,14 +142,20 @@ def _check_prediction(pred: Any, hook: str, n: int, steps: int, spec) -> None:
 
 
 def _check_bank_decoders(view: BackboneView, call, batch: Any, index: Tensor, pred: Prediction) -> None:
-    """A sub-decoder built for fewer steps predicts them; one built for F and warm-started reproduces the
-    backbone's decoder; the KL feature is laid out agents first."""
+    """A sub-decoder built for fewer steps predicts them and, warm-started, the backbone's first steps; one
+    built for F and warm-started reproduces the backbone's decoder; the KL feature is laid out agents first."""
     spec, n = view.spec, len(index)
     short = max(1, spec.future_steps // 3)
+    warm_hook = "fsn_warm_start" if view.manager.hook.fsn_warm_start.get_hookimpls() else "fsn_build_decoder"
     decoder = view.build_decoder(short).to(index.device).eval()
     shorter = view.prediction(batch, decoder(*call.args, **call.kwargs), index)
     _require(tuple(shorter.traj.shape) == (n, spec.num_modes, short, 2), "fsn_build_decoder",
              f"a decoder built for {short} steps must predict {short} steps, got {_shape(shorter.traj)}")
+    view.warm_start(decoder, short)
+    shorter = view.prediction(batch, decoder(*call.args, **call.kwargs), index)
+    _require(_close(shorter.traj, pred.traj[:, :, :short], atol=1e-4), warm_hook,
+             f"a sub-decoder for {short} steps, warm-started from the backbone, must reproduce the backbone's "
+             f"first {short} steps (largest difference {_gap(shorter.traj, pred.traj[:, :, :short]):.3g} m)")
     full = view.build_decoder(spec.future_steps).to(index.device).eval()
     view.warm_start(full, spec.future_steps)
     try:
@@ -155,9 +169,8 @@ def _check_bank_decoders(view: BackboneView, call, batch: Any, index: Tensor, pr
         again = view.prediction(batch, full(*call.args, **call.kwargs), index)
     finally:
         handle.remove()
-    _require(_close(again.traj, pred.traj, atol=1e-4), "fsn_warm_start" if view.manager.hook.fsn_warm_start
-             .get_hookimpls() else "fsn_build_decoder", "a sub-decoder for F steps, warm-started from the "
-             "backbone, must reproduce the backbone's decoder")
+    _require(_close(again.traj, pred.traj, atol=1e-4), warm_hook, "a sub-decoder for F steps, warm-started from "
+             "the backbone, must reproduce the backbone's decoder")
     features = view.kl_features(seen[0]) if seen else None
     _require(isinstance(features, Tensor) and features.shape[0] == n, "fsn_kl_features" if view.manager.hook
              .fsn_kl_features.get_hookimpls() else "fsn_spec.feature_agent_dim",

@@ -88,7 +88,8 @@ def _monitor_managers() -> None:
 
     def monitored():
         manager = make()
-        manager.add_hookcall_monitoring(lambda name, impls, kwargs: HOOKS_CALLED.add(name),
+        # a call counts only where an implementation ran (a hook called with none tests nothing)
+        manager.add_hookcall_monitoring(lambda name, impls, kwargs: HOOKS_CALLED.add(name) if impls else None,
                                         lambda outcome, name, impls, kwargs: None)
         return manager
 

@@ -124,6 +124,45 @@ def test_argoverse1_unreadable_map_and_test_split(av1_file, tmp_path):
         Argoverse1Reader(tmp_path / "maps", with_future=False).read_scene(path)
 
 
+def _centerline_npz(path: Path, **edits) -> Path:
+    """A two-lane centerline npz in the shared sample's layout (lane ids 7 and 9, 3 and 2 points), edited."""
+    arrays = {"lane_ids": np.array([7, 9]), "offsets": np.array([0, 3, 5]),
+              "points": np.array([[0.0, 0.0], [5.0, 0.0], [10.0, 0.0], [0.0, 3.5], [10.0, 3.5]])}
+    np.savez(path, **{**arrays, **edits})
+    return path
+
+
+@pytest.mark.parametrize("edit, detail", [
+    ({}, None),
+    ({"points": np.array([[0.0, 0.0], [5.0, np.nan], [10.0, 0.0], [0.0, 3.5], [10.0, 3.5]])},
+     r"lane 7 \(index 0\): point 1 is \[5.0, nan\], not finite"),
+    ({"offsets": np.array([0, 5, 5])}, r"lane 9 \(index 1\): offsets must increase, got 5 then 5"),
+    ({"lane_ids": np.array([7, 9, 11]), "offsets": np.array([0, 4, 3, 5])},
+     r"lane 9 \(index 1\): offsets must increase, got 4 then 3"),
+    ({"offsets": np.array([1, 3, 5])}, ".* do not fit together"),
+    ({"points": np.zeros((5, 3))}, ".* do not fit together"),
+])
+def test_centerline_npz_checks(tmp_path, edit, detail):
+    from fsn_plugin.data.maps import load_centerlines_npz
+
+    path = _centerline_npz(tmp_path / "MIA_centerlines.npz", **edit)
+    if detail is None:
+        lanes = load_centerlines_npz(path)
+        assert lanes.lane_ids.tolist() == [7, 9] and lanes.centerline(1).tolist() == [[0.0, 3.5], [10.0, 3.5]]
+        return
+    with pytest.raises(DataError, match=f"{path}: unreadable map: {detail}"):
+        load_centerlines_npz(path)
+
+
+def test_a_truncated_centerline_npz_is_a_one_line_error(tmp_path):
+    from fsn_plugin.data.maps import load_centerlines_npz
+
+    path = _centerline_npz(tmp_path / "PIT_centerlines.npz")
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(DataError, match=f"{path}: unreadable map: BadZipFile"):
+        load_centerlines_npz(path)
+
+
 def write_osm_xy(path: Path) -> None:
     """Two lanelets in metres: 10 -> 11 (11 continues 10), along x, 3.5 m wide."""
     nodes = {1: (0, 0), 2: (50, 0), 3: (100, 0), 4: (0, 3.5), 5: (50, 3.5), 6: (100, 3.5)}
@@ -518,6 +557,28 @@ def test_interaction_location_without_a_map_is_skipped_in_lenient_runs(interacti
     assert summary.kept == 7 and dict(summary.skipped) == {"unknown map": 1}
 
 
+def test_interaction_case_ids_are_compared_as_numbers(interaction_real, tmp_path):
+    track_file, reader = interaction_real
+    lines = track_file.read_text().splitlines()
+    rows = [l for l in lines[1:] if int(l.split(",")[1]) <= 40]
+    header = ["case_id"] + lines[0].split(",")
+    clean = write_csv(tmp_path / "val" / "TestScenarioForScripts_val.csv", header, [[f"1,{r}"] for r in rows])
+    mixed = write_csv(tmp_path / "train" / "TestScenarioForScripts_train.csv", header,
+                      [[f"{('1', '1.0', '01')[k % 3]},{r}"] for k, r in enumerate(rows)])
+    (want,), (got,) = reader.read(clean).scenes, reader.read(mixed).scenes
+    assert got.scene_id == want.scene_id == "TestScenarioForScripts_1"
+    for key, value in want.to_arrays().items():
+        if key != "source":
+            assert np.array_equal(got.to_arrays()[key], value, equal_nan=value.dtype.kind == "f"), key
+    bad = write_csv(tmp_path / "test" / "TestScenarioForScripts_test.csv", header,
+                    [[f"1,{r}"] for r in rows] + [[f"1.5,{rows[0]}"]])  # one more row, of a case "1.5"
+    line = len(rows) + 2
+    with pytest.raises(DataError, match=f"{bad}: bad case id: line {line}: case_id='1.5' is not a whole number"):
+        reader.read(bad)
+    lenient = reader.read(bad, lenient=True)
+    assert [e.reason for e in lenient.skipped] == ["bad case id"] and len(lenient.scenes) == 1
+
+
 def test_interaction_case_file_of_two_glued_copies(interaction_real, tmp_path):
     """A public case file holds two copies, the second header right after a row without a line break."""
     track_file, reader = interaction_real
@@ -533,7 +594,9 @@ def test_interaction_case_file_of_two_glued_copies(interaction_real, tmp_path):
     with pytest.raises(DataError, match=f"bad row: line {len(rows) + 1}: .*the header follows a row without"):
         reader.read(glued)
     result = reader.read(glued, lenient=True)
-    assert result.notes == {"bad lines left out": 1, "duplicate rows removed": len(rows) - 1} and not result.skipped
+    assert result.notes == {"duplicate rows removed": len(rows) - 1}
+    assert [(e.reason, e.detail.split(":")[0]) for e in result.skipped] == [("bad line", f"line {len(rows) + 1}")]
+    assert str(glued) in str(result.skipped[0])
     assert len(result.scenes) == len(expected)
     for got, want in zip(result.scenes, expected):
         for key, value in want.to_arrays().items():

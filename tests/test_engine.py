@@ -114,6 +114,21 @@ def test_blocks_partition_the_samples_in_rank_order():
     assert list(Engine().block(4)) == [0, 1, 2, 3] and Engine().gather_blocks([7, 8]) == [7, 8]
 
 
+@pytest.mark.parametrize("size, align, world", [(10, 4, 2), (10, 4, 3), (120, 16, 2), (5, 8, 2), (33, 32, 2), (0, 4, 2)])
+def test_aligned_blocks_cut_only_where_one_process_cuts_its_batches(size, align, world):
+    from types import SimpleNamespace
+
+    from fsn_plugin.protocol.engine import Engine
+
+    blocks = [Engine(SimpleNamespace(world_size=world, global_rank=r)).block(size, align) for r in range(world)]
+    assert [i for b in blocks for i in b] == list(range(size))  # a partition, in rank order
+    batches = [list(range(start, min(size, start + align))) for start in range(0, size, align)]
+    ranks = [[list(b[i: i + align]) for i in range(0, len(b), align)] for b in blocks]
+    assert [batch for rank in ranks for batch in rank] == batches  # each rank's batches are one process's
+    sizes = [len(b) for b in blocks]
+    assert max(sizes) - min(sizes) <= align  # as even as whole batches allow
+
+
 @pytest.mark.parametrize("override, message", [
     ("train.strategy=fsdp", "'train.strategy' must be one of"),
     ("train.precision=8", "'train.precision' must be one of"),

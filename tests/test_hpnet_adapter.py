@@ -68,6 +68,27 @@ def test_fsn_rows_come_from_the_proposal_stage_and_baselines_from_the_refined_ou
     assert latent.shape == (av1["agent"].num_nodes, 16)
 
 
+def test_the_latent_is_the_mean_over_modes_of_the_last_steps_proposal_tokens(av1):
+    # the tokens traj_propose decodes, [N*H*K, D]; those that decode the last historical step's proposal
+    # (the one the model predicts with) are the latent's, averaged over the K modes
+    net = model("argoverse")
+    seen = []
+    handle = net.Backbone.traj_propose.register_forward_hook(lambda module, args, out: seen.append(args[0]))
+    fsn = retrofit(net, "hpnet", HORIZONS).eval()
+    with torch.no_grad():
+        propose = net(av1)[0]
+        latent, _ = fsn.fsn.backbone.encode(av1)
+    handle.remove()
+    N, H, K, F = propose.shape[:4]
+    tokens = seen[0].view(N, H, K, -1)[:, H - 1]  # [N, K, D]
+    agent = av1["agent"]
+    decoded = net.Backbone.traj_propose(tokens.reshape(N * K, -1)).view(N, K, F, 2)
+    expected = to_global(decoded, agent["position"][:, H - 1, None].expand(N, K, 2),
+                         agent["heading"][:, H - 1, None].expand(N, K))
+    torch.testing.assert_close(expected, propose[:, -1], atol=1e-4, rtol=1e-4)  # these are the last step's
+    torch.testing.assert_close(latent, tokens.mean(1))
+
+
 def test_targets_mark_each_scenes_focal_agent(av1, manager):
     target = manager.hook.fsn_targets(model=model("argoverse"), batch=av1)
     agent = av1["agent"]

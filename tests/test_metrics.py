@@ -118,6 +118,17 @@ def test_joint_metrics_use_one_mode_for_the_scene():
     assert marginal == pytest.approx(1.0)  # each agent alone would pick its own best mode
 
 
+def test_a_collision_counts_at_a_horizon_only_where_both_agents_count_there():
+    # three agents of one scene: 0 and 1 overlap from the first step, 2 drives 3 m apart from both;
+    # agent 1's ground truth ends after step 10, so at 20 and 30 only agents 0 and 2 count: no collision
+    ahead, side_by_side, separate = track(1.0, 0, (0, 0)), track(1.0, 0, (0, 1.5)), track(1.0, 0, (0, -3.0))
+    pred = torch.stack([ahead, side_by_side, separate]).unsqueeze(1)  # [3, K=1, T, 2]
+    valid = torch.ones(3, T, dtype=torch.bool)
+    valid[1, 10:] = False
+    out = joint_metrics(pred, pred[:, 0], torch.tensor([0, 0, 0]), [10, 20, 30], gt_valid=valid)
+    assert [out[h]["CCR"] for h in (10, 20, 30)] == [1.0, 0.0, 0.0]
+
+
 def test_cross_collision_rate_with_oriented_boxes():
     ahead = track(1.0, 0, (0, 0))
     side_by_side = track(1.0, 0, (0, 1.5))  # 1.5 m apart, boxes 1.8 m wide: overlap

@@ -1,4 +1,6 @@
 """APM head, Dynamic Decoder bank and KL distillation."""
+import math
+
 import pytest
 import torch
 from torch import nn
@@ -49,6 +51,17 @@ def test_apm_loss_ignores_unlabelled_and_rejects_unknown_horizons():
         apm.loss(logits, torch.tensor([5, 7, -1]))
     with pytest.raises(ValueError, match="labels: expected"):
         apm.loss(logits, torch.tensor([5]))
+
+
+def test_apm_loss_against_its_closed_form():
+    # uniform logits over (5, 10, 30): the expected horizon is 15 and the cross-entropy log 3, whatever the label;
+    # L_reg = ((15 - label) / 30)^2 in horizon steps (not class indices), a label of -1 is left out
+    apm = APMHead(4, (5, 10, 30))
+    logits = torch.zeros(3, 3)
+    terms = apm.loss(logits, torch.tensor([10, 30, -1]))
+    assert terms["cls"].item() == pytest.approx(math.log(3))
+    assert terms["reg"].item() == pytest.approx((((15 - 10) / 30) ** 2 + ((15 - 30) / 30) ** 2) / 2)
+    assert terms["total"].item() == pytest.approx(math.log(3) + terms["reg"].item())
 
 
 class Recorder(nn.Module):

@@ -54,6 +54,20 @@ def test_adaptive_mode_follows_the_apm_and_coarse_banks_round_up(example_model, 
         fsn(example_batch, horizon=torch.tensor([5, 10]))
     with pytest.raises(ValueError, match="horizon: 31 outside"):
         fsn(example_batch, horizon=31)
+    with pytest.raises(ValueError, match="horizon: expected None, an int or .* got 10.0"):
+        fsn(example_batch, horizon=10.0)
+    with pytest.raises(ValueError, match="horizon: expected an integer tensor of steps, got dtype torch.float32"):
+        fsn(example_batch, horizon=per_agent.float())
+    with pytest.raises(ValueError, match="horizon: expected None, an int or .* got True"):
+        fsn(example_batch, horizon=True)
+
+
+def test_an_adapter_class_instead_of_an_instance_is_a_one_line_error(example_model):
+    from fsn_example.plugin import ExampleAdapter
+    from fsn_plugin.plugins import PluginError
+
+    with pytest.raises(PluginError, match="adapter: got the class ExampleAdapter, not an instance; pass ExampleAdapter()"):
+        retrofit(example_model, adapter=ExampleAdapter)
 
 
 def test_retrofit_rejects_horizons_beyond_the_backbone(example_model):

@@ -10,7 +10,8 @@ frames of either file is a scene, its vehicles tracked throughout the window the
 without one is skipped and counted ("no agent to predict"). A pedestrian file is not read alone: one without
 its vehicle file is an error, as is a pedestrian track id that is also a vehicle's.
 
-Case files (``<split>/<LOCATION>_<split>.csv``) add a leading ``case_id``; each case is a scene. Rows
+Case files (``<split>/<LOCATION>_<split>.csv``) add a leading ``case_id``; each case is a scene (ids are
+compared as numbers: ``1`` and ``1.0`` are one case). Rows
 repeated verbatim (some public copies hold every row twice) are removed and counted; ``track_to_predict``
 and ``interesting_agent`` mark the agents to predict and the focal one when present.
 
@@ -232,7 +233,8 @@ class InteractionReader:
 
         A bad file raises :class:`DataError`; with ``lenient`` it is skipped and counted instead, except
         that in a case file a bad case is skipped alone and a bad line (wrong field count, the header
-        again: two copies of the file joined) is left out and counted as "bad lines left out".
+        again: two copies of the file joined) is left out and counted as a skipped record ("bad line", naming
+        the line).
         """
         path = Path(path)
         match = TRACK_FILE.fullmatch(path.name)
@@ -265,8 +267,7 @@ class InteractionReader:
             if not lenient:
                 raise
             return ReadResult([], [error])
-        if table.dropped:
-            result.notes["bad lines left out"] = len(table.dropped)
+        result.skipped += [DataError(path, "bad line", dropped) for dropped in table.dropped]
         return result
 
     def _table(self, path: Path, header: list[str], rows: list[list[str]], lines: list[int]) -> dict:
@@ -347,9 +348,14 @@ class InteractionReader:
         location = self._location(path, True)
         position = header.index("case_id")
         order: dict[str, list[int]] = {}
-        for k, row in enumerate(rows):
-            order.setdefault(row[position], []).append(k)
         result = ReadResult([], [], {})
+        for k, row in enumerate(rows):
+            try:
+                order.setdefault(_case_key(path, row[position], lines[k]), []).append(k)
+            except DataError as error:
+                if not lenient:
+                    raise
+                result.skipped.append(error)
         removed = 0
         for case, members in order.items():
             try:
@@ -404,6 +410,18 @@ class InteractionReader:
             else:
                 result.skipped.append(DataError(path, "no agent to predict", f"window from frame {start}"))
         return result
+
+
+def _case_key(path: Path, value: str, line: int) -> str:
+    """A case id compared as a number: ``1``, ``1.0`` and ``01`` are case ``1``; a fractional or non-numeric
+    id is a ``bad case id``."""
+    try:
+        number = float(value)
+    except ValueError:
+        number = math.nan
+    if not math.isfinite(number) or number != round(number):
+        raise DataError(path, "bad case id", f"line {line}: case_id={value!r} is not a whole number")
+    return str(int(number))
 
 
 def _partner(path: Path) -> Path:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 import xml.etree.ElementTree as ET
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -131,12 +132,25 @@ def load_centerlines_npz(path: str | Path) -> LaneMap:
     """Read a ``<CITY>_centerlines.npz`` (``lane_ids`` [L], ``offsets`` [L+1], ``points`` [P, 2]): geometry only."""
     path = Path(path)
     try:
-        with np.load(path) as data:
+        with np.load(path, allow_pickle=False) as data:
             lane_ids, offsets, points = data["lane_ids"], data["offsets"], data["points"]
-    except (OSError, KeyError, ValueError) as error:
-        raise DataError(path, "unreadable map", repr(error)) from None
-    if offsets.shape != (len(lane_ids) + 1,) or offsets[-1] != len(points) or points.shape[1:] != (2,):
-        raise DataError(path, "unreadable map", "lane_ids, offsets and points do not fit together")
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as error:
+        raise DataError(path, "unreadable map", f"{type(error).__name__}: {error}") from None
+    if lane_ids.ndim != 1 or offsets.shape != (len(lane_ids) + 1,) or points.ndim != 2 or points.shape[1] != 2 \
+            or offsets[0] != 0 or offsets[-1] != len(points):
+        raise DataError(path, "unreadable map", "lane_ids [L], offsets [L+1] from 0 to P and points [P, 2] do not "
+                        "fit together")
+    step = np.diff(offsets)
+    if (step <= 0).any():
+        lane = int(np.flatnonzero(step <= 0)[0])
+        raise DataError(path, "unreadable map", f"lane {int(lane_ids[lane])} (index {lane}): offsets must increase, "
+                        f"got {int(offsets[lane])} then {int(offsets[lane + 1])}")
+    bad = ~np.isfinite(points).all(1)
+    if bad.any():
+        point = int(np.flatnonzero(bad)[0])
+        lane = int(np.searchsorted(offsets, point, side="right") - 1)
+        raise DataError(path, "unreadable map", f"lane {int(lane_ids[lane])} (index {lane}): point {point} is "
+                        f"{points[point].tolist()}, not finite")
     return LaneMap.from_polylines(lane_ids, np.split(points.astype(np.float64), offsets[1:-1]))
 
 

@@ -203,10 +203,17 @@ class Engine:
         else:
             self.fabric.clip_gradients(module, optimizer, max_norm=max_norm, error_if_nonfinite=False)
 
-    def block(self, size: int) -> range:
+    def block(self, size: int, align: int = 1) -> range:
         """This rank's contiguous block of ``size`` items in order (rank 0 the first): for sharding work
-        whose results are gathered in rank order (:meth:`gather`) back into the order of one process."""
-        return range(self.rank * size // self.world, (self.rank + 1) * size // self.world)
+        whose results are gathered in rank order (:meth:`gather`) back into the order of one process.
+
+        Blocks start at multiples of ``align`` (the batch size of the sharded work): each rank's batches are
+        then batches one process makes, item for item, so a batch-dependent rounding (a softmax over a
+        batch's rows, say) is the same in every process count.
+        """
+        chunks = -(-size // align)
+        return range(min(size, self.rank * chunks // self.world * align),
+                     min(size, (self.rank + 1) * chunks // self.world * align))
 
     def gather(self, value: Any) -> list[Any]:
         """Every rank's ``value`` (any picklable object), in rank order, on every rank."""

@@ -274,8 +274,9 @@ class Protocol:
     def eval_batches(self, samples: SampleSet, shard: bool = False):
         """Evaluation batches of ``samples`` in order, on the device: ``(batch, sample indices)``; with
         ``shard``, those of this rank's block of the samples only."""
-        loader = self._loader(samples, self.cfg["eval"]["batch_size"]) if not shard else \
-            self._loader(torch.utils.data.Subset(samples, self.engine.block(len(samples))), self.cfg["eval"]["batch_size"])
+        size = self.cfg["eval"]["batch_size"]
+        loader = self._loader(samples, size) if not shard else \
+            self._loader(torch.utils.data.Subset(samples, self.engine.block(len(samples), size)), size)
         for batch, _, index in loader:
             yield self.to_device(batch), index
 
@@ -323,7 +324,7 @@ class Protocol:
                 for i, part in zip(index, horizon_labels(q, horizons).cpu().split(sizes)):
                     per_score[score][i] = part
         if self.engine.world > 1:
-            mine = self.engine.block(len(samples))
+            mine = self.engine.block(len(samples), self.cfg["eval"]["batch_size"])
             full = self.engine.gather_blocks(full[mine.start: mine.stop])
             per_score = {score: self.engine.gather_blocks(part[mine.start: mine.stop]) for score, part in per_score.items()}
         return per_score, full
@@ -648,8 +649,9 @@ class Protocol:
         if self.engine.world == 1:
             return columns
         parts = self.engine.gather(columns)
-        return {key: value if key == "horizons" else np.concatenate([part[key] for part in parts])
-                for key, value in columns.items()}
+        keys = max((part.keys() for part in parts), key=len)  # a rank with an empty block has no batch columns
+        return {key: columns["horizons"] if key == "horizons" else
+                np.concatenate([part[key] for part in parts if key in part]) for key in keys}
 
     def _report(self, models: dict, out_dir: Path, split: str, name: str, manifest: Manifest | None) -> dict:
         """``results.json`` and the tables and figures from ``per_agent.npz`` (recomputed on every call, so
