@@ -76,7 +76,8 @@ DEFAULTS: dict[str, Any] = {
     # cv_window: the constant-velocity reference continues the mean velocity of this many last observations;
     # metrics: marginal (per agent), joint (per scene, also), auto (joint for INTERACTION data; eval_metrics)
     "eval": {"batch_size": 64, "miss_threshold_m": 2.0, "cv_window": 20, "metrics": "auto"},
-    "output": {"root": "runs", "plots": True, "scene_figures": 4},
+    # reuse_stale: keep stages trained by other code (another fsn_plugin or adapter source) instead of stopping
+    "output": {"root": "runs", "plots": True, "scene_figures": 4, "reuse_stale": False},
     # a comparison run (fsn_plugin/protocol/harness.py; docs/strategies.md): the strategies compared, each
     # fine-tuned from the shared orig model for compare.epochs (at fsn.lr, else train.lr) and evaluated at
     # every observation length of compare.lengths (default 2..H) and horizon of horizons.table; None: the
@@ -96,8 +97,8 @@ CHOICES = {
     "train.accelerator": ACCELERATORS,
 }
 LOGGERS = ("csv", "tensorboard")
-PRESENTATION = ("output.root", "output.plots", "output.scene_figures", "data.workers", "train.num_workers",
-                "train.strategy", "train.loggers")
+PRESENTATION = ("output.root", "output.plots", "output.scene_figures", "output.reuse_stale", "data.workers",
+                "train.num_workers", "train.strategy", "train.loggers")
 
 
 class ConfigError(ValueError):
@@ -161,6 +162,7 @@ RULES: dict[str, Callable[[Any], str | None]] = {
     "eval.cv_window": _number(int, 1),
     "compare.epochs": _number(int, 1), "compare.reference": _text(),
     "output.root": _text(), "output.plots": _flag, "output.scene_figures": _number(int, 0),
+    "output.reuse_stale": _flag,
 }
 # keys with checks of their own in _validate
 CHECKED_APART = ("name", "seeds", "device", "model", "horizons.table", "horizons.it", "horizons.labels",

@@ -15,6 +15,11 @@ def shared_data() -> Path:
     return Path(os.environ.get("FSN_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
+def shared_design() -> Path:
+    """The design notes beside the data samples (``shared/design``, found as :func:`shared_data` is)."""
+    return shared_data().parent / "design"
+
+
 @pytest.fixture(scope="session")
 def real_data() -> Path:
     root = shared_data()

@@ -1,5 +1,8 @@
 """Benchmark helpers: process-tree memory counts the workers, the bench package has no import circle."""
 import ast
+import math
+import os
+import re
 import sys
 import textwrap
 from pathlib import Path
@@ -68,54 +71,64 @@ def test_the_ceiling_kernel_does_the_dp_cells_work():
     assert np.allclose(out[:, 0], squared.min(1)) and np.allclose(out[:, 1], squared.max(1))
 
 
-def test_bench_train_prints_both_comparisons_with_consistent_positive_numbers(real_data, tmp_path):
-    # the quick run on real Argoverse 1 batches; against the official HiVT only where FSN_HIVT_REPO is set
-    import math
-    import os
-    import re
+def _bench_rows(text: str) -> dict[str, list[str]]:
+    rows = {}
+    for line in text.splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and cells[0] not in ("implementation", "processes"):
+            rows[cells[0].split(" (")[0]] = cells
+    return rows
 
+
+def _positive(cell: str) -> float:
+    value = float(cell.rstrip("x"))
+    assert math.isfinite(value) and value > 0, cell
+    return value
+
+
+def test_bench_train_prints_both_comparisons_with_consistent_positive_numbers(real_data, tmp_path, monkeypatch):
+    # the quick run on real Argoverse 1 batches, without an official checkout (its row says so)
     from fsn_plugin.bench import train
     from fsn_plugin.plugins import PluginError
 
+    monkeypatch.delenv("FSN_HIVT_REPO", raising=False)
     with pytest.raises(PluginError, match="adapter 'example' is not supported"):
         train.bench_train("example", quick=True)
     with pytest.raises(PluginError, match=f"FSN_HIVT_REPO={tmp_path}: .*not a HiVT checkout"):
         train._official(str(tmp_path))
     text = train.bench_train(quick=True)
     print(text)
-    rows = {}
-    for line in text.splitlines():
-        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
-        if line.startswith("| ") and cells[0] not in ("implementation", "processes"):
-            rows[cells[0].split(" (")[0]] = cells
-
-    def positive(cell):
-        value = float(cell.rstrip("x"))
-        assert math.isfinite(value) and value > 0, cell
-        return value
-
+    rows = _bench_rows(text)
     ours = rows["fsn_hivt"]
-    ours_wall, _ = positive(ours[1]), positive(ours[2])
-    if os.environ.get("FSN_HIVT_REPO"):
-        official = rows["official HiVT"]
-        ratio = positive(ours[3])
-        assert abs(ratio - ours_wall / positive(official[1])) <= 0.01 + 0.01 * ratio
-        positive(official[2]), positive(ours[4])
-        assert ours[5].endswith("met" if ratio <= train.OFFICIAL_GOAL else "missed")
-        assert float(re.search(r"\|difference\| (\S+)\)", text).group(1)) < 1e-5
-    else:
-        assert rows["official HiVT"][1].startswith("not measured: FSN_HIVT_REPO is not set")
-        assert ours[5].endswith("not measured")
+    _positive(ours[1]), _positive(ours[2])
+    assert rows["official HiVT"][1].startswith("not measured: FSN_HIVT_REPO is not set")
+    assert ours[5].endswith("not measured")
     size = int(re.search(r"batches of (\d+) Argoverse 1", text).group(1))
     one, two = rows["1"], rows["2"]
     assert one[1] == two[1] and one[5] == "1.00x"
     for world, row in ((1, one), (2, two)):
-        steps, wall, _, rate = int(row[1]), positive(row[2]), positive(row[3]), positive(row[4])
+        steps, wall, _, rate = int(row[1]), _positive(row[2]), _positive(row[3]), _positive(row[4])
         assert abs(rate - world * steps * size / wall) <= 0.03 * rate  # samples/s of all the processes
-    scaling = positive(two[5])
-    assert abs(scaling - positive(two[4]) / positive(one[4])) <= 0.01 + 0.01 * scaling
+    scaling = _positive(two[5])
+    assert abs(scaling - _positive(two[4]) / _positive(one[4])) <= 0.01 + 0.01 * scaling
     assert two[6].endswith("met" if scaling >= train.SCALING_GOAL else "missed")
     assert re.search(r"1-minute load average \d+\.\d before, \d+\.\d after", text)
+
+
+def test_bench_train_against_the_official_hivt(real_data):
+    if not os.environ.get("FSN_HIVT_REPO"):
+        pytest.skip("set FSN_HIVT_REPO to an official HiVT checkout to time it beside ours")
+    from fsn_plugin.bench import train
+
+    text = train.bench_train(quick=True)
+    print(text)
+    rows = _bench_rows(text)
+    ours, official = rows["fsn_hivt"], rows["official HiVT"]
+    ratio = _positive(ours[3])
+    assert abs(ratio - _positive(ours[1]) / _positive(official[1])) <= 0.01 + 0.01 * ratio
+    _positive(official[2]), _positive(ours[4])
+    assert ours[5].endswith("met" if ratio <= train.OFFICIAL_GOAL else "missed")
+    assert float(re.search(r"\|difference\| (\S+)\)", text).group(1)) < 1e-5
 
 
 def test_bench_precision_trains_fsn_hivt_at_each_precision_from_the_same_start(real_data):

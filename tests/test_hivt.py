@@ -21,9 +21,9 @@ from fsn_plugin.data.maps import city_index
 from fsn_plugin.plugins import AdapterManager
 from fsn_plugin.retrofit import retrofit
 from fsn_plugin.testing import check_adapter
-from conftest import read_av1
+from conftest import read_av1, shared_design
 
-SPEC = Path(__file__).resolve().parents[2] / "shared" / "design" / "hivt64_state_dict.txt"
+SPEC = shared_design() / "hivt64_state_dict.txt"
 
 
 @pytest.fixture(scope="module")

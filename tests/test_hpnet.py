@@ -3,7 +3,6 @@ checkpoints, and the official checkout (optional: FSN_HPNET_REPO)."""
 import os
 import pickle
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +13,9 @@ from fsn_hpnet.model import HPNet, future_targets, load_hpnet_checkpoint, predic
 from fsn_hpnet.transform import (ARGOVERSE_OPTIONS, INTERACTION_OPTIONS, hpnet_argoverse_transform,
                                  hpnet_interaction_transform)
 from fsn_plugin.data.scene import DataError
-from conftest import read_av1
+from conftest import read_av1, shared_design
 
-DESIGN = Path(__file__).resolve().parents[2] / "shared" / "design"
+DESIGN = shared_design()
 SMALL = {"hidden_dim": 16, "num_heads": 2}
 AV1_OPTIONS = {**ARGOVERSE_OPTIONS, "max_agents": 6}
 

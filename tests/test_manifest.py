@@ -78,3 +78,38 @@ def test_stages_recorded_without_keys_compare_with_the_folder_config(run):
     path.write_text(json.dumps(data))
     manifest, logged = reopen(run, ["apm.epochs=3"])
     assert manifest.done("ir") and logged == ["[fsn_frechet_kl] runs again: apm.epochs was 20, now 3"]
+
+
+def test_code_fingerprint_follows_every_source_file_of_the_packages(tmp_path, monkeypatch):
+    import sys
+
+    from fsn_plugin.protocol.manifest import code_fingerprint, stage_packages
+
+    package = tmp_path / "fsn_fingerprinted"
+    (package / "sub").mkdir(parents=True)
+    (package / "__init__.py").write_text("")
+    (package / "sub" / "model.py").write_text("WIDTH = 64\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = code_fingerprint(["fsn_plugin", "fsn_fingerprinted"])
+    assert code_fingerprint(["fsn_plugin", "fsn_fingerprinted"]) == before and len(before) == 16
+    (package / "sub" / "model.py").write_text("WIDTH = 32\n")
+    assert code_fingerprint(["fsn_plugin", "fsn_fingerprinted"]) != before
+    assert code_fingerprint(["fsn_plugin"]) != before
+    sys.modules.pop("fsn_fingerprinted", None)
+    assert stage_packages("hivt") == ["fsn_plugin", "fsn_hivt"] and stage_packages("example") == ["fsn_plugin", "fsn_example"]
+
+
+def test_stages_run_by_other_code_stop_a_rerun_unless_reuse_stale(run, monkeypatch):
+    from fsn_plugin.protocol import manifest as module
+
+    recorded = json.loads((run / "manifest.json").read_text())["stages"]
+    assert {entry["code"] for entry in recorded.values()} == {module.code_fingerprint(module.stage_packages("example"))}
+    monkeypatch.setattr(module, "code_fingerprint", lambda packages: "0123456789abcdef")  # the code changed
+    with pytest.raises(ConfigError, match=rf"{run}: stage data ran with other code \(fingerprint [0-9a-f]{{16}}, "
+                                          r"now 0123456789abcdef\); -o output.reuse_stale=true keeps it"):
+        reopen(run, [])
+    manifest, logged = reopen(run, ["output.reuse_stale=true"])
+    assert all(manifest.done(s) for s in ("data", "ir", "it10"))
+    assert "[ir] kept although it ran with other code (output.reuse_stale)" in logged
+    manifest.start("fsn_frechet_kl")  # a stage that runs again records the code it runs with
+    assert manifest.data["stages"]["fsn_frechet_kl"]["code"] == "0123456789abcdef"

@@ -15,6 +15,30 @@ from fsn_plugin.io import atomic_write_json
 PACKAGES = ("fsn-plugin", "torch", "torch-geometric", "numpy", "numba", "pluggy")
 
 
+def stage_packages(adapter: str) -> list[str]:
+    """The packages whose code a stage runs: ``fsn_plugin`` and the package of adapter ``adapter`` (a
+    registered name)."""
+    from fsn_plugin.plugins import get_registry
+
+    registered = get_registry().adapters.get(adapter)
+    module = registered.value.__module__.split(".")[0] if registered else "fsn_plugin"
+    return list(dict.fromkeys(["fsn_plugin", module]))
+
+
+def code_fingerprint(packages: list[str]) -> str:
+    """16 hex digits of the SHA-256 of the Python sources of ``packages`` (importable names), each file
+    named by its path within its package."""
+    import hashlib
+    import importlib
+
+    digest = hashlib.sha256()
+    for name in packages:
+        root = Path(importlib.import_module(name).__file__).parent
+        for path in sorted(root.rglob("*.py")):
+            digest.update(f"{name}/{path.relative_to(root).as_posix()}\0".encode() + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
+
+
 def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version()}
     for name in PACKAGES:
@@ -28,16 +52,19 @@ def package_versions() -> dict[str, str]:
 class Manifest:
     """``<run>/manifest.json``, rewritten atomically on every change.
 
-    Each stage records the values of the config keys that determine it (:func:`fsn_plugin.config.stage_keys`).
-    Reopening a run folder with another config keeps the stages whose keys are unchanged (a key added to
-    the defaults since a stage ran counts as unchanged at its default) and runs the others again, each
-    named in one line; a finished run (``eval`` done) of another config is refused, so no result is lost.
+    Each stage records the values of the config keys that determine it (:func:`fsn_plugin.config.stage_keys`)
+    and the fingerprint of the code that ran it (:func:`code_fingerprint`). Reopening a run folder with
+    another config keeps the stages whose keys are unchanged (a key added to the defaults since a stage ran
+    counts as unchanged at its default) and runs the others again, each named in one line; a finished run
+    (``eval`` done) of another config is refused, so no result is lost. A stage run by other code stops
+    the reopening with a one-line error naming it, unless ``output.reuse_stale`` keeps it (logged).
     """
 
     def __init__(self, run_dir: Path, config: dict, log: Callable[[str], None] = print, writer: bool = True) -> None:
         """Open (or start) the run folder's manifest for ``config``; ``writer`` False: read it as another rank
         of a data-parallel run does (rank 0 writes), keeping the same record in memory."""
         self.path, self.config, self.writer = run_dir / "manifest.json", config, writer
+        self.code = code_fingerprint(stage_packages(config["adapter"]))
         digest = config_hash(config)
         if self.path.exists():
             try:
@@ -65,6 +92,14 @@ class Manifest:
             if self.writer:
                 log(f"[{stage}] runs again: {key} was {old!r}, now {new!r}")
                 (run_dir / "checkpoints" / f"{stage}.partial").unlink(missing_ok=True)  # no resuming across configs
+        stale = [stage for stage, entry in self.data["stages"].items() if entry.get("code") != self.code]
+        if stale and not get(self.config, "output.reuse_stale"):
+            then = self.data["stages"][stale[0]].get("code") or "not recorded"
+            raise ConfigError(f"{run_dir}: stage {stale[0]} ran with other code (fingerprint {then}, now {self.code}); "
+                              "-o output.reuse_stale=true keeps it anyway, -o name=... starts a new run")
+        for stage in stale:
+            if self.writer:
+                log(f"[{stage}] kept although it ran with other code (output.reuse_stale)")
 
     def _changed_key(self, stage: str, entry: dict) -> tuple[str, Any, Any] | None:
         """The first key of ``stage`` whose value differs from the one it ran with, as (key, then, now)."""
@@ -99,7 +134,7 @@ class Manifest:
 
     def start(self, stage: str) -> None:
         entry = self.data["stages"].setdefault(stage, {})
-        entry.update(status="running", keys=_plain(stage_keys(stage, self.config)),
+        entry.update(status="running", keys=_plain(stage_keys(stage, self.config)), code=self.code,
                      started=entry.get("started", time.strftime("%Y-%m-%d %H:%M:%S")))
         self.save()
 
