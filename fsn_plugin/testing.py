@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from fsn_plugin.backbone import BackboneView
+from fsn_plugin.metrics import agent_errors
 from fsn_plugin.plugins import AdapterManager
 from fsn_plugin.types import Prediction, Target
 
@@ -79,6 +80,7 @@ def check_adapter(adapter: str | Any, model: nn.Module, batch: Any) -> None:
         with torch.no_grad():
             _check_inference(view, batch)
         _check_loss(view, batch)
+        _check_frames(view, batch)
     finally:
         view.remove()
         model.train(was_training)
@@ -182,6 +184,54 @@ def _check_loss(view: BackboneView, batch: Any) -> None:
     _check_terms(terms, "fsn_loss")
     if view.manager.hook.fsn_backbone_loss.get_hookimpls():
         _check_terms(view.training_loss(batch, view.spec.future_steps), "fsn_backbone_loss")
+
+
+FRAME_FIT_STEPS = 300
+FRAME_TOLERANCE_M = 0.05
+
+
+def _free(value: Any, leaves: list[Tensor]) -> Any:
+    """``value`` (a decoder output) with each floating-point tensor replaced by a trainable copy (in ``leaves``)."""
+    if isinstance(value, Tensor):
+        if not value.is_floating_point():
+            return value
+        leaves.append(value.detach().clone().requires_grad_(True))
+        return leaves[-1]
+    if isinstance(value, Mapping):
+        return {key: _free(item, leaves) for key, item in value.items()}
+    if isinstance(value, (tuple, list)):
+        return type(value)(_free(item, leaves) for item in value)
+    return value
+
+
+def _check_frames(view: BackboneView, batch: Any) -> None:
+    """The decoder output that minimises ``fsn_loss`` (fitted directly, no network involved) is scored
+    about 0 m by the evaluation path (``fsn_prediction`` against ``fsn_targets``) for every evaluated agent
+    whose ground truth reaches F: the loss's targets and the evaluation's ground truth share one frame. A
+    model that trains well but evaluates poorly on its own training data fails here."""
+    steps = view.spec.future_steps
+    with torch.no_grad():
+        output, index = view.decoder_output(batch)
+    leaves: list[Tensor] = []
+    fitted = _free(output, leaves)
+    # steps of about lr per coordinate (m) reach futures tens of metres away; no momentum, so the modes the
+    # best-mode losses leave without a gradient stay where they are
+    optimizer = torch.optim.Adam(leaves, lr=1.0, betas=(0.0, 0.99))
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, FRAME_FIT_STEPS)
+    for _ in range(FRAME_FIT_STEPS):
+        optimizer.zero_grad()
+        view.loss(batch, fitted, index, steps)["reg"].backward()
+        optimizer.step()
+        schedule.step()
+    with torch.no_grad():
+        pred, target = view.prediction(batch, fitted, index), view.targets(batch)
+        counted = target.eval_mask & target.valid[:, -1]
+        errors = agent_errors(pred.traj, target.future, [steps], target.valid)["minFDE"][counted, 0]
+    worst = float(errors.max()) if errors.numel() else 0.0
+    _require(worst <= FRAME_TOLERANCE_M, "fsn_prediction / fsn_targets / fsn_loss",
+             f"the decoder output fitted to minimise fsn_loss is scored {worst:.3g} m minFDE at {steps} steps by "
+             f"the evaluation (fsn_prediction against fsn_targets), not about 0: the loss and the evaluation do "
+             "not see the future in the same frame or order")
 
 
 def _check_terms(terms: Any, hook: str) -> None:

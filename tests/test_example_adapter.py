@@ -1,5 +1,6 @@
 """The example backbone's adapter: every hook against its contract, and the conformance checker."""
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -16,6 +17,31 @@ def manager():
 
 def test_conformance(example_model, example_batch):
     check_adapter("example", example_model, example_batch)
+
+
+@pytest.mark.parametrize("broken", ["prediction", "targets"])
+def test_check_adapter_catches_a_loss_and_an_evaluation_in_different_frames(example_model, example_batch, broken):
+    # the adapter's loss trains against agent-frame futures; here the evaluation sees another frame
+    from fsn_example.plugin import ExampleAdapter
+    from fsn_plugin.hookspecs import hookimpl
+    from fsn_plugin.testing import AdapterCheckError
+
+    class Turned(ExampleAdapter):
+        @hookimpl
+        def fsn_prediction(self, model, batch, output, index):
+            pred = super().fsn_prediction(model, batch, output, index)
+            return pred if broken != "prediction" else type(pred)(pred.traj.flip(-1), pred.logits, pred.horizon,
+                                                                   pred.scores)
+
+        @hookimpl
+        def fsn_targets(self, model, batch):
+            target = super().fsn_targets(model, batch)
+            # the ground truth of the agent before
+            return target if broken != "targets" else dataclasses.replace(target, future=target.future.roll(1, 0))
+
+    with pytest.raises(AdapterCheckError, match=r"fsn_prediction / fsn_targets / fsn_loss: the decoder output fitted "
+                                                r"to minimise fsn_loss is scored \S+ m minFDE at 30 steps"):
+        check_adapter(Turned(), example_model, example_batch)
 
 
 def test_spec_names_real_submodules(manager, example_model):

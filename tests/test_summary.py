@@ -84,3 +84,21 @@ def test_label_split_and_chance_level():
     assert split["full_future"] == {"5": 2, "10": 0, "30": 1, "none": 0}
     assert split["censored"] == {"5": 1, "10": 1, "30": 0, "none": 1}
     assert majority_share(labels[labels > 0]) == pytest.approx(3 / 5) and majority_share(labels[:0]) is None
+
+
+def test_the_report_warns_where_the_base_model_is_not_better_than_constant_velocity():
+    from fsn_plugin.protocol.report import base_model_check
+
+    def cells(*means):
+        return {h: {"count": 10, "minFDE": [m, None]} for h, m in zip((5, 30), means)}
+
+    def results(ir, cv):
+        return {"meta": {"table1": [("IR", "IR"), ("CV (mean velocity)", "CV")], "table_horizons": [5, 30]},
+                "summary": {"table1": {"IR": cells(*ir), "CV (mean velocity)": cells(*cv)}}}
+
+    assert base_model_check(results((0.4, 3.7), (0.8, 7.2))) is None
+    warning = base_model_check(results((0.9, 16.7), (0.8, 7.2)))
+    assert "not better than constant velocity (minFDE: 5 steps 0.900 against 0.800 m, 30 steps 16.700 against " \
+           "7.200 m)" in warning
+    assert "30 steps" in base_model_check(results((0.4, 7.2), (0.8, 7.2))) and "5 steps" not in \
+        base_model_check(results((0.4, 7.2), (0.8, 7.2)))  # a tie is not better

@@ -92,6 +92,26 @@ def table1(results: dict) -> tuple[str, list[list]]:
     return "\n".join(lines), rows
 
 
+def base_model_check(results: dict) -> str | None:
+    """A warning line where the base model (IR) is not better than constant velocity at some Table 1 horizon
+    (minFDE; minJointFDE under joint metrics), else None: such a model is undertrained or broken, and methods
+    trained from it differ by training length more than by what they do."""
+    meta = results["meta"]
+    summary, _, metric, _ = _table1_source(results)
+    label = {model: name for name, model in meta["table1"]}
+    if "IR" not in label or "CV" not in label:
+        return None
+    ir, cv = summary["table1"][label["IR"]], summary["table1"][label["CV"]]
+    worse = [h for h in meta["table_horizons"]
+             if ir[h]["count"] and cv[h]["count"] and ir[h][metric][0] >= cv[h][metric][0]]
+    if not worse:
+        return None
+    pairs = ", ".join(f"{h} steps {ir[h][metric][0]:.3f} against {cv[h][metric][0]:.3f} m" for h in worse)
+    return (f"**Warning: the IR model is not better than constant velocity ({metric}: {pairs}).** It is "
+            "undertrained or broken (tools/ir_probe.py scores it on its own training scenes too); differences "
+            "between methods trained from it measure training length more than the methods.")
+
+
 def intervals(results: dict) -> tuple[str, list[list]]:
     """Every FSN variant's minFDE (joint metrics: minJointFDE) difference to IR+ft per horizon (Markdown, CSV rows)."""
     meta = results["meta"]
@@ -198,8 +218,11 @@ def write_all(results: dict, name: str, out_dir: Path, plots_on: bool, manifest=
     header = _header(results)
     joint = results["meta"].get("metrics") == "joint"
     quoted = paper.markdown(results["meta"]["adapter"]) if not joint else ""  # the paper's are per agent
+    warning = base_model_check(results)
+    if warning:
+        log(warning.replace("**", ""))
     atomic_write_text(out_dir / "table1.md", f"# Table 1 ({name})\n\n{_header(results, joint)}\n\n{t1}\n\n{ci}\n"
-                      + (f"\n{quoted}\n" if quoted else ""))
+                      + (f"\n{warning}\n" if warning else "") + (f"\n{quoted}\n" if quoted else ""))
     atomic_write_text(out_dir / "table2.md", f"# Table 2 ({name})\n\n{header}\n\n{t2}\n\nLabels:\n\n"
                       f"{labels_markdown(results)}\n")
     atomic_write_text(out_dir / "table1.csv", _csv(t1_rows))
