@@ -1,0 +1,63 @@
+"""This project's HiVT pipeline against the official one, without the checkout: raw Argoverse 1 CSV -> reader ->
+transform -> model -> adapter prediction in the city frame, and one training step's loss and gradients, against
+``tests/fixtures/official_hivt.pt`` (written from the official code by ``tools/make_official_fixtures.py``)."""
+from pathlib import Path
+
+import pytest
+import torch
+from torch_geometric.data import Batch
+
+from fsn_hivt.model import HiVT
+from fsn_hivt.plugin import OPTIONS
+from fsn_hivt.transform import hivt_transform
+from fsn_plugin.backbone import BackboneView
+from fsn_plugin.data.argoverse1 import Argoverse1Reader
+from fsn_plugin.plugins import AdapterManager
+
+FIXTURE = Path(__file__).parent / "fixtures" / "official_hivt.pt"
+
+
+@pytest.fixture(scope="module")
+def official():
+    return torch.load(FIXTURE, weights_only=True)
+
+
+def ours(official, real_data, arithmetic: bool):
+    """Our model with the fixture's weights, its view, and the batch of the fixture's sequences."""
+    maps = real_data / "argoverse1" / "map_centerlines"
+    folder = real_data / "argoverse1" / "forecasting" / "val" / "data"
+    reader = Argoverse1Reader(maps)
+    options = {**OPTIONS, **official["hparams"], "official_arithmetic": arithmetic}
+    batch = Batch.from_data_list([hivt_transform(reader.read_scene(folder / name), options) for name in official["files"]])
+    model = HiVT(**options).eval()
+    model.load_state_dict(official["state_dict"], strict=True)
+    return BackboneView(model, AdapterManager("hivt")), batch
+
+
+def city(prediction: torch.Tensor, batch) -> torch.Tensor:
+    """Scene-frame (AV-centred) predictions [N, K, F, 2] -> city frame, with each sample's origin and theta."""
+    theta, origin = batch.theta[batch.batch].double(), batch.origin[batch.batch].double()
+    c, s = torch.cos(theta)[:, None, None], torch.sin(theta)[:, None, None]
+    x, y = prediction[..., 0].double(), prediction[..., 1].double()
+    return torch.stack([c * x - s * y, s * x + c * y], -1) + origin[:, None, None]
+
+
+def test_the_whole_pipeline_predicts_what_the_official_one_does(official, real_data):
+    view, batch = ours(official, real_data, arithmetic=True)
+    with torch.no_grad():
+        pred = view.backbone_prediction(batch)
+    gap = (city(pred.traj, batch) - official["city_traj"]).norm(dim=-1).max()
+    print(f"largest position gap to the official pipeline: {float(gap):.3g} m")
+    assert gap <= 1e-4
+    torch.testing.assert_close(pred.probs, official["probs"], atol=1e-5, rtol=1e-5)
+
+
+def test_one_training_step_has_the_official_loss_and_gradients(official, real_data):
+    view, batch = ours(official, real_data, arithmetic=True)
+    terms = view.training_loss(batch, 30)
+    terms["total"].backward()
+    assert float(terms["total"]) == pytest.approx(float(official["loss"]), abs=1e-5)
+    for name, parameter in view.model.named_parameters():
+        expected = official["grads"][name]
+        gap = float((parameter.grad - expected).abs().max())
+        assert gap <= 1e-5 + 1e-4 * float(expected.abs().max()), name
