@@ -66,6 +66,14 @@ def av1_batch(av1_scenes):
     return Batch.from_data_list([hpnet_argoverse_transform(s, AV1_OPTIONS) for s in av1_scenes])
 
 
+def hpnet_batches(root) -> dict:
+    """``{variant: batch}``: the av1_batch and interaction_batch fixtures' batches, built from the data at ``root``
+    (the official-equality fixtures are computed on them: tools/make_official_fixtures.py)."""
+    return {"argoverse": Batch.from_data_list([hpnet_argoverse_transform(s, AV1_OPTIONS)
+                                               for s in read_av1(root, "train", 2)]),
+            "interaction": _interaction_batch(root)}
+
+
 def rotated(scene, angle: float):
     """The scene turned by ``angle`` (rad) about the origin (HPNet's outputs turn with it)."""
     from dataclasses import replace
@@ -77,6 +85,10 @@ def rotated(scene, angle: float):
 
 @pytest.fixture(scope="module")
 def interaction_batch(real_data):
+    return _interaction_batch(real_data)
+
+
+def _interaction_batch(real_data):
     """Three windows of the shared INTERACTION scenario, the second and third turned (its cars all head east)."""
     from fsn_plugin.data.interaction import InteractionReader
 
