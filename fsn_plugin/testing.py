@@ -186,7 +186,8 @@ def _check_loss(view: BackboneView, batch: Any) -> None:
         _check_terms(view.training_loss(batch, view.spec.future_steps), "fsn_backbone_loss")
 
 
-FRAME_FIT_STEPS = 300
+FRAME_FIT_STEPS = 400
+FRAME_STEP_M = (2.0, 1e-3)  # sign-descent step, first and last (geometric): about 100 m of travel, 1 mm at the end
 FRAME_TOLERANCE_M = 0.05
 
 
@@ -214,15 +215,17 @@ def _check_frames(view: BackboneView, batch: Any) -> None:
         output, index = view.decoder_output(batch)
     leaves: list[Tensor] = []
     fitted = _free(output, leaves)
-    # steps of about lr per coordinate (m) reach futures tens of metres away; no momentum, so the modes the
-    # best-mode losses leave without a gradient stay where they are
-    optimizer = torch.optim.Adam(leaves, lr=1.0, betas=(0.0, 0.99))
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, FRAME_FIT_STEPS)
-    for _ in range(FRAME_FIT_STEPS):
-        optimizer.zero_grad()
+    # sign descent: every coordinate moves by the step whatever its gradient's scale (a mean over thousands
+    # of points, a Laplace scale near 0), and the modes a best-mode loss leaves without a gradient stay put
+    first, last = FRAME_STEP_M
+    for k in range(FRAME_FIT_STEPS):
+        for leaf in leaves:
+            leaf.grad = None
         view.loss(batch, fitted, index, steps)["reg"].backward()
-        optimizer.step()
-        schedule.step()
+        with torch.no_grad():
+            for leaf in leaves:
+                if leaf.grad is not None:
+                    leaf -= first * (last / first) ** (k / (FRAME_FIT_STEPS - 1)) * leaf.grad.sign()
     with torch.no_grad():
         pred, target = view.prediction(batch, fitted, index), view.targets(batch)
         counted = target.eval_mask & target.valid[:, -1]
