@@ -62,11 +62,13 @@ def test_the_ceiling_kernel_does_the_dp_cells_work():
     # the streaming min/max visits every cell of every pair: its answers are the extreme squared distances
     import numpy as np
 
-    from fsn_plugin.bench.frechet import _stream_min_max
+    from fsn_plugin.bench.frechet import _ceiling
 
     rng = np.random.default_rng(0)
     x, y = rng.normal(size=(37, 7, 2)), rng.normal(size=(37, 5, 2))
-    out = _stream_min_max(x, y, np.empty((37, 2)))
+    threads = torch.get_num_threads()
+    out = _ceiling(x, y, np.empty((37, 2)))
+    assert torch.get_num_threads() == threads  # as the bench launches it: later torch work is unchanged
     squared = ((x[:, :, None] - y[:, None]) ** 2).sum(-1).reshape(37, -1)
     assert np.allclose(out[:, 0], squared.min(1)) and np.allclose(out[:, 1], squared.max(1))
 

@@ -18,13 +18,19 @@ import numpy as np
 import torch
 
 from fsn_plugin.bench._common import AV1_TRAIN_SEQUENCES, best_of, shared_data_root
-from fsn_plugin.score.frechet import LANES, frechet_distance
+from fsn_plugin.score.frechet import LANES, frechet_distance, keeping_torch_threads
 from fsn_plugin.score.scores import horizon_labels, horizon_scores
 from fsn_plugin.score.soft import soft_frechet_distance
 
 HORIZONS = tuple(range(5, 31))
 MODES = 6
 LABEL_GOAL_S = 120.0  # labels for all of Argoverse 1 train in under 2 minutes
+
+
+def _ceiling(x, y, out):
+    """:func:`_stream_min_max` launched as the Fréchet kernel is, leaving torch's thread count alone."""
+    with keeping_torch_threads():
+        return _stream_min_max(x, y, out)
 
 
 @numba.njit(parallel=True, boundscheck=False, error_model="numpy", cache=True)
@@ -94,7 +100,7 @@ def _kernel_table(rng: np.random.Generator, quick: bool) -> tuple[list[str], dic
         pairs = rows * cols
         ours = frechet_distance(x, y).numpy()
         x_np, y_np, bounds = x.numpy(), y.numpy(), np.empty((pairs, 2))
-        results = {"streaming min/max (the ceiling)": (best_of(lambda: _stream_min_max(x_np, y_np, bounds), 5), pairs, None),
+        results = {"streaming min/max (the ceiling)": (best_of(lambda: _ceiling(x_np, y_np, bounds), 5), pairs, None),
                    "fsn-plugin (numba)": (best_of(lambda: frechet_distance(x, y), 5), pairs, 0.0)}
         torch_values = frechet_distance(x, y, backend="torch").numpy()
         results["fsn-plugin (torch backend)"] = (best_of(lambda: frechet_distance(x, y, backend="torch")), pairs,

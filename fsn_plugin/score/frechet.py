@@ -13,6 +13,7 @@ Two backends compute the same numbers:
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Sequence
 
@@ -157,16 +158,24 @@ def _run_kernel(x: Tensor, y: Tensor, x_valid: Tensor | None, y_valid: Tensor | 
     array = lambda t: t.contiguous().numpy()  # noqa: E731
     no_mask = np.empty(0, bool)
     out = np.full((x_index.shape[0], x_steps.shape[1]), np.inf, dtype=array(x).dtype)
-    torch_threads = torch.get_num_threads()
-    try:
+    with keeping_torch_threads():  # numba.get_num_threads() already starts numba's threading layer
         _frechet_cells(array(x), array(y), no_mask if x_valid is None else array(x_valid),
                        no_mask if y_valid is None else array(y_valid), array(x_start), array(y_start),
                        array(x_index), array(y_index), array(x_steps), array(y_steps), n, m,
                        numba.get_num_threads(), out)
-    finally:  # numba's OpenMP layer sets this thread's team size, which torch reads as its own thread count
+    return torch.from_numpy(out)
+
+
+@contextlib.contextmanager
+def keeping_torch_threads():
+    """Torch's thread count as it was before the block (which launches a parallel numba kernel): numba's
+    OpenMP layer sets this thread's team size, which torch reads as its own thread count."""
+    torch_threads = torch.get_num_threads()
+    try:
+        yield
+    finally:
         if torch.get_num_threads() != torch_threads:
             torch.set_num_threads(torch_threads)
-    return torch.from_numpy(out)
 
 
 def _numba_sq(pairs: CurvePairs, x_steps: Tensor, y_steps: Tensor) -> Tensor:
