@@ -34,16 +34,6 @@ SEQUENCES = 4
 SIZE = {"embed_dim": 16, "num_heads": 2}
 
 
-def perturbed(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
-    """Every parameter moved by seeded Gaussian noise: std 0.05 plus half the parameter's own spread."""
-    generator = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for parameter in model.parameters():
-            spread = parameter.std() if parameter.numel() > 1 else torch.tensor(0.0)
-            parameter.add_(torch.randn(parameter.shape, generator=generator) * (0.05 + 0.5 * spread))
-    return model
-
-
 def to_city(local: torch.Tensor, batch) -> torch.Tensor:
     """Official outputs [K, N, F, 2] (each agent's rotated frame, from its last observed position) -> [N, K, F, 2]
     in the city frame (m)."""
@@ -119,7 +109,7 @@ def hivt_fixture(repo: str, shared: Path) -> None:
     """``official_hivt.pt`` (see the module docstring)."""
     from fsn_hivt.official import import_official, official_hparams
     from fsn_plugin.data.argoverse1 import Argoverse1Reader
-    from test_hivt import CenterlineMap
+    from test_hivt import CenterlineMap, perturbed
 
     official = import_official(repo)
     maps = shared / "argoverse1" / "map_centerlines"
