@@ -79,8 +79,8 @@ def example_model():
 
 # ---------------------------------------------------------------- every hook is called by some test
 # Adapter hooks are recorded by a monitor on every plugin manager the toolkit creates; registration hooks
-# when the registry collects them. After a whole-suite run (or any run with FSN_HOOK_COVERAGE=1), a hookspec
-# no test called fails the session.
+# when the registry collects them. After a whole-suite run (or any run with FSN_HOOK_COVERAGE=1) with the real
+# data present, a hookspec no test called fails the session.
 
 HOOKS_CALLED: set[str] = set()
 _DESELECTED: list = []
@@ -129,6 +129,11 @@ def pytest_sessionfinish(session, exitstatus):
     hooks = {name for name in dir(hookspecs) if name.startswith("fsn_")}
     missing = sorted(hooks - HOOKS_CALLED)
     reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if not (shared_data() / "argoverse1").is_dir():  # the HiVT and HPNet adapters' tests need the real data
+        if reporter:
+            reporter.write_line(f"hook coverage not checked: no real data at {shared_data()} "
+                                f"({len(hooks) - len(missing)}/{len(hooks)} hookspecs called without it)")
+        return
     if reporter:
         reporter.write_line(f"hook coverage: {len(hooks) - len(missing)}/{len(hooks)} hookspecs called by the tests")
     if missing:
