@@ -30,7 +30,7 @@ DEFAULTS: dict[str, Any] = {
     "model": {},
     "data": {
         "format": "argoverse1",
-        "train": None,
+        "train": None,  # a folder or a list of folders
         "val": None,
         "map_dir": None,
         "radius_m": 50.0,
@@ -73,6 +73,11 @@ DEFAULTS: dict[str, Any] = {
     "fsn": {"epochs": 8, "lambda_kl": 0.5, "temperature": 1.0, "route": "all", "lr": None, "warm_start": True},
     # seeds: the seeds of the Table 2 rows other than Table 1's FSN (default: ``seeds``; a subset of it)
     "ablation": {"scores": ["frechet", "fde", "ade"], "kl": [True, False], "seeds": None},
+    # when every training stage stops (fsn_plugin/protocol/training.py; docs/protocol.md, "When a stage
+    # stops"): dev_fraction of the train scenes (by a hash of the scene id, the same for every seed) are
+    # held out as the dev split each stage selects its epoch on; the reported split is never used
+    "converge": {"dev_fraction": 0.1, "patience": 4, "min_delta": 0.005, "lr_patience": 2, "lr_factor": 0.5,
+                 "warmup_epochs": 1},
     # cv_window: the constant-velocity reference continues the mean velocity of this many last observations;
     # metrics: marginal (per agent), joint (per scene, also), auto (joint for INTERACTION data; eval_metrics)
     "eval": {"batch_size": 64, "miss_threshold_m": 2.0, "cv_window": 20, "metrics": "auto"},
@@ -140,12 +145,21 @@ def _flags(value: Any) -> str | None:
 RULES: dict[str, Callable[[Any], str | None]] = {
     "seed": _number(int, 0),
     "adapter": _text(),
-    "data.train": _text(optional=True), "data.val": _text(optional=True), "data.map_dir": _text(optional=True),
+    "data.train": lambda value: None if value is None or isinstance(value, str) or (
+        isinstance(value, list) and value and all(isinstance(v, str) for v in value)) else
+    "must be a folder or a non-empty list of folders",
+    "data.val": _text(optional=True), "data.map_dir": _text(optional=True),
     "data.cache": _text(optional=True),
     "data.radius_m": _number(float, 0, above=True),
     "data.max_train": _number(int, 1, optional=True), "data.max_val": _number(int, 1, optional=True),
     "data.lenient": _flag, "data.in_memory": _flag, "data.workers": _number(int, 1),
     "horizons.future": _number(int, 1),
+    "converge.dev_fraction": lambda value: None if isinstance(value, (int, float)) and not isinstance(value, bool)
+    and 0 < value < 0.5 else "must be a share of the train scenes in (0, 0.5)",
+    "converge.patience": _number(int, 1), "converge.min_delta": _number(float, 0),
+    "converge.lr_patience": _number(int, 1), "converge.warmup_epochs": _number(int, 0),
+    "converge.lr_factor": lambda value: None if isinstance(value, (int, float)) and not isinstance(value, bool)
+    and 0 < value <= 1 else "must be a number in (0, 1]",
     "train.epochs": _number(int, 1), "train.batch_size": _number(int, 1), "train.accumulate": _number(int, 1), "train.lr": _number(float, 0, above=True),
     "train.weight_decay": _number(float, 0), "train.grad_clip": _number(float, 0, above=True, optional=True),
     "train.num_workers": _number(int, 0), "train.devices": _number(int, 1),
@@ -267,6 +281,8 @@ def _validate(config: dict) -> None:
         section, key = dotted.split(".")
         if isinstance(config[section][key], str):
             config[section][key] = _expand(dotted, config[section][key])
+        elif isinstance(config[section][key], list):
+            config[section][key] = [_expand(dotted, v) for v in config[section][key]]
     if not isinstance(config["name"], str) or not re.fullmatch(r"[A-Za-z0-9._-]+", config["name"]):
         raise ConfigError(f"config: 'name' must be letters, digits, '.', '_' or '-', got {config['name']!r}")
     _check_future(config)
@@ -429,8 +445,8 @@ CONTROL = re.compile(r"orig\+ft(?:([2-9]|[1-9]\d+)x)?")
 
 # the keys that determine the output of a stage; any other stage depends on every key but PRESENTATION
 DATA_KEYS = ("data.format", "data.train", "data.val", "data.map_dir", "data.radius_m", "data.max_train",
-             "data.max_val", "data.lenient", "data.cache")
-BACKBONE_KEYS = DATA_KEYS + ("seed", "device", "adapter", "model", "horizons.future", "train")  # IR and IT
+             "data.max_val", "data.lenient", "data.cache", "converge.dev_fraction")
+BACKBONE_KEYS = DATA_KEYS + ("seed", "device", "adapter", "model", "horizons.future", "train", "converge")  # IR, IT
 
 
 # what only the comparison's evaluation reads: no training stage depends on them

@@ -73,9 +73,16 @@ def test_a_run_writes_tables_metrics_plots_and_manifest(finished):
     assert "| IT |" in stdout and "| IR |" in stdout and "| FSN |" in stdout
     for name in ("table1.md", "table1.csv", "table2.md", "table2.csv", "metrics.csv", "intervals.csv", "results.json",
                  "per_agent.npz", "manifest.json", "fde_vs_horizon.png", "apm_confusion.png", "scene_0.png",
-                 "labels.pt"):
+                 "labels.pt", "gate.json", "dev_curve.png"):
         assert (run / name).is_file(), name
     manifest = json.loads((run / "manifest.json").read_text())
+    # two epochs are too few: IR+ft (2 more) beats IR, and the pages say so first
+    verdict = json.loads((run / "gate.json").read_text())
+    assert verdict["converged"] is False and verdict["control_gain_30"]["high"] < 0
+    assert verdict["curve"] == manifest["stages"]["ir"]["curve"] and verdict["stopped_epoch"] == 2
+    assert verdict["dev_size"] == manifest["stages"]["data"]["dev_scenes"] > 0
+    for page in ("table1.md", "table2.md"):
+        assert (run / page).read_text().startswith("**Not converged: IR+ft still beats its base IR by "), page
     assert manifest["versions"]["torch"] and len(manifest["config_hash"]) == 16
     stages = manifest["stages"]
     assert all(entry["status"] == "done" for entry in stages.values())
@@ -85,6 +92,7 @@ def test_a_run_writes_tables_metrics_plots_and_manifest(finished):
     assert not {"fsn_nokl_s1", "fsn_fde_kl_s1", "apm_frechet_nokl_s1", "apm_fde_kl_s1"} & set(stages)
     assert "it30" not in stages  # IT at F is the IR training
     assert stages["data"]["records"]["train"] == {"read": 120, "kept": 120, "skipped": {}}
+    assert stages["ir"]["budget"] == 2 and stages["ir"]["best_epoch"] <= stages["ir"]["stopped_epoch"] <= 2
     table2 = (run / "table2.md").read_text()
     assert table2.count("| frechet |") == 2 and table2.count("| fde |") == 2
     table1 = (run / "table1.md").read_text()
@@ -269,7 +277,7 @@ def test_top1_labels_rank_each_models_modes_by_its_own_probabilities(synthetic_d
 
     config = load_config(tiny_config(synthetic_data, tmp_path, train={"epochs": 1}, fsn={"epochs": 1},
                                      labels={"source": source, "reduction": "top1"}),
-                         ["data.max_train=16", "data.max_val=8"])
+                         ["data.max_train=16", "data.max_val=8", "converge.dev_fraction=0.3"])
     protocol = Protocol(config, quiet=True)
     protocol.stage_data()
     ir = protocol.stage_backbone("ir", 30)
@@ -305,7 +313,10 @@ def test_the_apm_learns_from_full_future_agents_only_unless_told_otherwise():
 
     labels = [torch.tensor([5, 10, -1]), torch.tensor([30, 15])]
     full = [torch.tensor([True, False, False]), torch.tensor([True, False])]
+    split = {"frechet": {"train": labels, "dev": labels[::-1]}, "full_future": {"train": full, "dev": full[::-1]}}
     only_full = SimpleNamespace(cfg={"labels": {"full_future_only": True}})
     every = SimpleNamespace(cfg={"labels": {"full_future_only": False}})
-    assert [t.tolist() for t in Protocol.apm_labels(only_full, labels, full)] == [[5, -1, -1], [30, -1]]
-    assert [t.tolist() for t in Protocol.apm_labels(every, labels, full)] == [[5, 10, -1], [30, 15]]
+    kept = Protocol.apm_labels(only_full, split, "frechet")
+    assert [t.tolist() for t in kept["train"]] == [[5, -1, -1], [30, -1]]
+    assert [t.tolist() for t in kept["dev"]] == [[30, -1], [5, -1, -1]]
+    assert [t.tolist() for t in Protocol.apm_labels(every, split, "frechet")["train"]] == [[5, 10, -1], [30, 15]]

@@ -277,9 +277,14 @@ def test_two_processes_compare_as_one_with_the_doubled_batch(synthetic_data, tmp
     finish(launch(one))
     with np.load(tmp_path / "one" / "compare" / "matrix.npz") as a, np.load(tmp_path / "two" / "compare" / "matrix.npz") as b:
         compared = [key for key in a.files if key.startswith("minFDE/")]
-        assert len(compared) == 7 * 3  # the 4 strategies and the controls orig+ft, orig+ft2x, orig+ft3x at 3 lengths
+        # the 4 strategies and the controls orig+ft, orig+ft2x, orig+ft3x at 3 lengths, and CV
+        assert len(compared) == 7 * 3 + 1
         for key in compared:
             np.testing.assert_allclose(b[key], a[key], rtol=5e-5, atol=1e-5, err_msg=key)
+    stages = [json.loads((tmp_path / run / "compare" / "manifest.json").read_text())["stages"] for run in ("one", "two")]
+    for name, entry in stages[0].items():  # the convergence rule kept the same epoch of every stage
+        assert (entry.get("best_epoch"), entry.get("stopped_epoch")) == \
+            (stages[1][name].get("best_epoch"), stages[1][name].get("stopped_epoch")), name
 
 
 class OneProcessHarness:

@@ -24,6 +24,7 @@ reason, over the whole split (packs made by earlier runs included).
 """
 from __future__ import annotations
 
+import copy
 import ctypes
 import errno
 import fcntl
@@ -321,6 +322,12 @@ class SceneCache(Dataset):
 
     def __len__(self) -> int:
         return len(self.entries)
+
+    def subset(self, indices: list[int]) -> SceneCache:
+        """The scenes ``indices`` of this cache, in that order (a view: ``subset[k]`` is ``self[indices[k]]``)."""
+        view = copy.copy(self)
+        view.entries, view._open = [self.entries[i] for i in indices], {}
+        return view
 
     def __getitem__(self, index: int) -> Scene:
         name, i = self.entries[index]

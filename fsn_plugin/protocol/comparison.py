@@ -40,7 +40,7 @@ from typing import Callable
 import numpy as np
 
 from fsn_plugin.io import atomic_write_json, atomic_write_text
-from fsn_plugin.protocol.report import _cell, _interval as _interval_text, _pm
+from fsn_plugin.protocol.report import _cell, _interval as _interval_text, _pm, gate_headline, gate_markdown
 from fsn_plugin.protocol.summary import _interval, focal_mean, mean_std
 
 CELL_KEYS = ("minADE", "minFDE", "MR")  # the order LaKD's tables give
@@ -335,6 +335,10 @@ def comparison_markdown(summary: dict) -> str:
         parts += [f"## Measured here and {PAPER_LABEL}", "",
                   f"The right column is quoted from {meta['paper']['source']}: reported numbers on another "
                   "dataset size and setup, not measured here and not comparable cell for cell.", "", paper, ""]
+    gate = summary.get("gate")
+    if gate is not None:
+        first = gate_headline(gate)
+        parts = ([first, ""] if first else []) + parts + [gate_markdown(gate, "dev_curve.png"), ""]
     return "\n".join(parts)
 
 
@@ -392,6 +396,9 @@ def write_comparison(summary: dict, out_dir: Path, plots: bool = True,
     atomic_write_text(written[0], comparison_markdown(summary))
     atomic_write_text(written[1], comparison_csv(summary))
     atomic_write_json(written[2], summary)
+    if summary.get("gate") is not None:
+        written.append(out_dir / "gate.json")
+        atomic_write_json(written[-1], summary["gate"])
     if plots:
         try:
             from fsn_plugin.protocol import plots as figures
@@ -399,6 +406,9 @@ def write_comparison(summary: dict, out_dir: Path, plots: bool = True,
             log("comparison plots skipped: matplotlib is not installed (pip install 'fsn-plugin[plots]')")
         else:
             written += figures.comparison_plots(summary, out_dir)
+            if summary.get("gate") is not None:
+                written.append(out_dir / "dev_curve.png")
+                figures.dev_curve(summary["gate"], written[-1])
     return written
 
 

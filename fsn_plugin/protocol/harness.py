@@ -26,6 +26,7 @@ from fsn_plugin.nn import APMHead
 from fsn_plugin.plugins import PluginError, get_strategy
 from fsn_plugin.protocol import comparison
 from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, write_columns
+from fsn_plugin.protocol.gate import control_minus_base, focal_minfde, gate
 from fsn_plugin.protocol.training import stage_seed
 from fsn_plugin.strategies.base import Strategy, Trained
 from fsn_plugin.strategies.baselines import Finetuned, control_name
@@ -86,9 +87,11 @@ class Harness:
             return step((protocol.to_device(batch), None if batch_labels is None else batch_labels.to(self.device),
                          index), forward)
 
+        view = BackboneView(modules[0], protocol.manager)
         protocol.fit_stage(name, modules, on_device, protocol.finetune_batches(seed, labels),
                            self.cfg["compare"]["epochs"] * repeat, protocol.finetune_lr(), self.cfg["train"]["grad_clip"],
-                           seed=seed, module=module, prepare=prepare, after_backward=after_backward)
+                           protocol.backbone_minfde(view, self.F), seed=seed, module=module, prepare=prepare,
+                           after_backward=after_backward)
 
     def reduce_mean(self, value: Tensor) -> Tensor:
         if self.reduce is None:
@@ -134,7 +137,7 @@ class Harness:
                 if cfg["labels"]["source"] == "it" and not prefix else {self.F: base}
             predict = protocol.label_predictions(it, base, None)
             labels = protocol.stage_labels(predict, base.targets, name=f"{prefix}labels")
-            apm_labels = protocol.apm_labels(labels[score]["train"], labels["full_future"]["train"])
+            apm_labels = protocol.apm_labels(labels, score)
             torch.manual_seed(stage_seed(protocol.seed, f"{prefix}apm_{score}"))
             apm = APMHead(base.spec.latent_dim, cfg["horizons"]["labels"], hidden=cfg["apm"]["hidden"]).to(self.device)
             protocol.stage_apm(f"{prefix}apm_{score}", base, apm, apm_labels)
@@ -188,6 +191,7 @@ def run_comparison(protocol: Any) -> dict | None:
 
     rows = [Evaluated(comparison.model_key(name, seed, length), row(model, length))
             for name, per_seed in trained.items() for seed, model in per_seed.items() for length in lengths]
+    rows.append(protocol.cv_row(harness.orig(), cfg["horizons"]["table"]))
     path = protocol.run_dir / "matrix.npz"
 
     @torch.no_grad()
@@ -207,6 +211,19 @@ def run_comparison(protocol: Any) -> dict | None:
             "order": [s.name for s in strategies], "reference": cfg["compare"]["reference"], "lengths": lengths,
             "full_length": H, "future": protocol.F, "table_horizons": cfg["horizons"]["table"],
             "miss_threshold_m": cfg["eval"]["miss_threshold_m"], "paper": LAKD_REPORTED}
-    summary = comparison.summarize_matrix(read_columns(path), meta)
+    columns = read_columns(path)
+    summary = comparison.summarize_matrix(columns, meta)
+    controls = [s.name for s in strategies if isinstance(s, Finetuned)]
+    summary["gate"] = orig_gate(protocol, columns, controls[0], sorted(trained[controls[0]]), H) if controls else None
     comparison.write_comparison(summary, protocol.run_dir, cfg["output"]["plots"])
     return summary
+
+
+def orig_gate(protocol: Any, columns: dict[str, np.ndarray], control: str, seeds: list[int], length: int) -> dict:
+    """The convergence gate of ``orig`` against ``control`` (fewest passes first) on full histories."""
+    at = {"focal": columns["focal"], "horizons": columns["horizons"], "minFDE/CV": columns["minFDE/CV"],
+          "minFDE/orig": columns[f"minFDE/{comparison.model_key('orig', protocol.seed, length)}"]}
+    at |= {f"minFDE/{control}/s{s}": columns[f"minFDE/{comparison.model_key(control, s, length)}"] for s in seeds}
+    stages = protocol.manifest.data["stages"]
+    return gate("orig", control, focal_minfde(at, "orig", protocol.F), focal_minfde(at, "CV", protocol.F),
+                control_minus_base(at, control, "orig"), protocol.F, stages["ir"], stages["data"].get("dev_scenes"))

@@ -94,7 +94,24 @@ def scene(figure_data: dict, title: str, path: Path) -> None:
     _save(figure, path)
 
 
+def dev_curve(gate: dict, path: Path) -> None:
+    """The base stage's dev curve (:mod:`fsn_plugin.protocol.gate`): dev minFDE (m) per epoch, the kept epoch
+    marked, constant velocity's minFDE on the reported split as a reference line."""
+    epochs, values = zip(*gate["curve"])
+    figure, axis = plt.subplots(figsize=(5, 3))
+    axis.plot(epochs, values, marker="o", ms=3, label=f"{gate['base']}, dev split ({gate['dev_size']} scenes)")
+    axis.axvline(gate["best_epoch"], color="grey", ls=":", label=f"kept: epoch {gate['best_epoch']}")
+    cv = gate[f"cv_minfde_{gate['future']}"]
+    if cv is not None:
+        axis.axhline(cv, color="tab:red", ls="--", lw=1, label="constant velocity (reported split)")
+    axis.set(xlabel="epoch (0: before training)", ylabel="dev minFDE (m)")
+    axis.set_title(f"{gate['base']}: stopped after {gate['stopped_epoch']} of {gate['budget']} epochs", fontsize=9)
+    axis.legend(fontsize=7)
+    _save(figure, path)
+
+
 def write_plots(results: dict, out_dir: Path) -> None:
+    dev_curve(results["gate"], out_dir / "dev_curve.png")
     fde_vs_horizon(results, out_dir / "fde_vs_horizon.png")
     confusion(results, out_dir / "apm_confusion.png")
     for n, data in enumerate(results["figures"]):

@@ -7,6 +7,7 @@
                 cells are [mean, std over seeds]; intervals are paired bootstrap 95% intervals; under joint
                 metrics (meta ``metrics``) ``summary["joint"]`` holds Table 1 and its intervals over scenes
     figures     a few scenes (lanes, history, truth, modes with probabilities, every agent's chosen horizon)
+    gate        the convergence gate of the base model (:mod:`fsn_plugin.protocol.gate`; also ``gate.json``)
 """
 from __future__ import annotations
 
@@ -110,6 +111,44 @@ def base_model_check(results: dict) -> str | None:
     return (f"**Warning: the IR model is not better than constant velocity ({metric}: {pairs}).** It is "
             "undertrained or broken (tools/ir_probe.py scores it on its own training scenes too); differences "
             "between methods trained from it measure training length more than the methods.")
+
+
+def gate_headline(gate: dict) -> str | None:
+    """The first line of a page whose base has not converged (None where it has)."""
+    if gate["converged"]:
+        return None
+    F = gate["future"]
+    gain = gate[f"control_gain_{F}"]
+    if gate["best_epoch"] == 0:
+        return (f"**Not converged: the base {gate['base']} never improved on its initialisation (its stage kept "
+                "epoch 0 by the dev minFDE). It learned nothing; this page makes no claim about methods.**")
+    return (f"**Not converged: {gate['control']} still beats its base {gate['base']} by {-gain['mean']:.3f} m "
+            f"minFDE at {F} steps (95% interval [{gain['low']:+.3f}, {gain['high']:+.3f}] m of control − base, "
+            f"more than {gate['gain_share']:.0%} of the base's {gate[f'base_minfde_{F}']:.3f} m). Differences "
+            "between methods on this page measure training length; it makes no claim about methods.**")
+
+
+def gate_markdown(gate: dict, curve_figure: str | None = None) -> str:
+    """The gate as a Markdown section: the base's stopping, the verdict, ``control − base`` per horizon."""
+    F = gate["future"]
+    cv = gate[f"cv_minfde_{F}"]
+    lines = ["## Convergence gate", "",
+             f"Base **{gate['base']}**: trained {gate['stopped_epoch']} of its {gate['budget']} budgeted epochs "
+             f"and kept epoch {gate['best_epoch']} (the lowest dev minFDE; dev split of {gate['dev_size']} scenes "
+             f"held out of the train data); minFDE at {F} steps {gate[f'base_minfde_{F}']:.3f} m"
+             + (f", constant velocity {cv:.3f} m" if cv is not None else "") + ". "
+             + ("Converged: its control does not beat it by more than "
+                f"{gate['gain_share']:.0%} with an interval excluding 0." if gate["converged"] else
+                "**Not converged**: it never improved on its initialisation." if gate["best_epoch"] == 0 else
+                "**Not converged**: its control beats it (below)."), ""]
+    if curve_figure:
+        lines += [f"![dev curve of {gate['base']}]({curve_figure})", ""]
+    horizons = sorted(int(h) for h in gate["control_minus_base"])
+    lines += [f"| {gate['control']} − {gate['base']} (minFDE, m) | " + " | ".join(f"{h} steps" for h in horizons)
+              + " |", "|---" * (len(horizons) + 1) + "|",
+              "| 95% interval | " + " | ".join(_interval(gate["control_minus_base"][str(h)]) for h in horizons)
+              + " |"]
+    return "\n".join(lines)
 
 
 def intervals(results: dict) -> tuple[str, list[list]]:
@@ -221,9 +260,15 @@ def write_all(results: dict, name: str, out_dir: Path, plots_on: bool, manifest=
     warning = base_model_check(results)
     if warning:
         log(warning.replace("**", ""))
-    atomic_write_text(out_dir / "table1.md", f"# Table 1 ({name})\n\n{_header(results, joint)}\n\n{t1}\n\n{ci}\n"
-                      + (f"\n{warning}\n" if warning else "") + (f"\n{quoted}\n" if quoted else ""))
-    atomic_write_text(out_dir / "table2.md", f"# Table 2 ({name})\n\n{header}\n\n{t2}\n\nLabels:\n\n"
+    first = gate_headline(results["gate"])
+    if first:
+        log(first.replace("**", ""))
+    first = f"{first}\n\n" if first else ""
+    section = gate_markdown(results["gate"], "dev_curve.png" if plots_on else None)
+    atomic_write_text(out_dir / "table1.md", f"{first}# Table 1 ({name})\n\n{_header(results, joint)}\n\n{t1}\n\n{ci}\n"
+                      + (f"\n{warning}\n" if warning else "") + (f"\n{quoted}\n" if quoted else "")
+                      + f"\n{section}\n")
+    atomic_write_text(out_dir / "table2.md", f"{first}# Table 2 ({name})\n\n{header}\n\n{t2}\n\nLabels:\n\n"
                       f"{labels_markdown(results)}\n")
     atomic_write_text(out_dir / "table1.csv", _csv(t1_rows))
     atomic_write_text(out_dir / "table2.csv", _csv(t2_rows))

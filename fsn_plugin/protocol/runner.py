@@ -1,6 +1,6 @@
 """The paper's protocol as resumable stages (method.md, "The paper's protocol").
 
-    data              scene caches of the train and val splits
+    data              scene caches of the train and val splits; the dev split is carved from the train scenes
     ir                the backbone trained once at F (IR; also IT at F, which is the same procedure)
     it<f>             the backbone trained at each other fixed horizon f of ``horizons.it`` (IT)
     label_bank        (``labels.source: bank``) one sub-decoder per horizon trained on the frozen IR encoder
@@ -15,16 +15,23 @@ Seeds: IR, IT, the labels and the pre-trained APMs train once (``seed``). IR+ft 
 main score with KL) repeat under each of ``seeds``; the other Table 2 rows under ``ablation.seeds``.
 Under one seed IR+ft and every FSN model see the train split in the same order.
 
+Every training stage stops by the convergence rule (:mod:`fsn_plugin.protocol.training`) on its selection
+metric over the dev split (``converge.dev_fraction`` of the train scenes, never trained on): minFDE at
+the stage's horizon for a backbone, the mean over ``horizons.table`` of its sub-decoders' minFDE for FSN
+and the label bank, the APM's own loss for the APM.
+
 Each stage records its status in ``manifest.json``; a rerun of the same command skips finished stages
 and resumes an interrupted training from its last epoch checkpoint, so it ends with the same numbers.
 """
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -35,15 +42,17 @@ from fsn_plugin.config import DEFAULTS, ConfigError, eval_metrics
 from fsn_plugin.data.cache import SceneCache, make_reader, prepare
 from fsn_plugin.horizons import round_up
 from fsn_plugin.io import atomic_torch_save, atomic_write_json, load_checkpoint
+from fsn_plugin.metrics import agent_errors
 from fsn_plugin.nn import APMHead
 from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager, get_score
 from fsn_plugin.progress import progress_bar
 from fsn_plugin.protocol.engine import Engine, default_dtype, precision_dtype
 from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, write_columns
 from fsn_plugin.protocol.frames import RigidFrame, fit_frame, matched_by_distance
+from fsn_plugin.protocol.gate import control_minus_base, focal_minfde, gate
 from fsn_plugin.protocol.harness import run_comparison
 from fsn_plugin.protocol.manifest import Manifest
-from fsn_plugin.protocol.training import fit, load_trained, stage_seed
+from fsn_plugin.protocol.training import Convergence, fit, load_trained, outcome, stage_seed
 from fsn_plugin.backbone import BackboneView
 from fsn_plugin.retrofit import FlexiSteps, FSNModel
 from fsn_plugin.score.scores import horizon_labels, horizon_scores
@@ -70,6 +79,20 @@ class SampleSet(Dataset):
 
     def __getitem__(self, index: int):
         return index, self.samples[index] if self.samples is not None else self.transform(self.scenes[index])
+
+
+def train_folders(config: dict) -> list[str]:
+    """``data.train`` as a list of folders (it may name one)."""
+    folders = config["data"]["train"]
+    return [folders] if isinstance(folders, str) else list(folders)
+
+
+def dev_scenes(scene_ids: list[str], fraction: float) -> np.ndarray:
+    """[scenes] bool: the scenes of the dev split, those whose id hashes (the first 8 bytes of SHA-256 of
+    ``dev/<id>``) below ``fraction`` of the range: about that share of any set of scenes, the same for every
+    seed, run and machine."""
+    return np.array([int.from_bytes(hashlib.sha256(f"dev/{sid}".encode()).digest()[:8], "big") < fraction * 2 ** 64
+                     for sid in scene_ids], dtype=bool)
 
 
 def variant_name(score: str, kl: bool) -> str:
@@ -132,7 +155,7 @@ class Protocol:
         self.ablation_seeds = config["ablation"]["seeds"] or self.seeds
         self.run_dir = run_dir
         self.ckpt = self.run_dir / "checkpoints"
-        self._latents: dict[int, torch.Tensor] = {}
+        self._latents_of: dict[tuple[int, str], torch.Tensor] = {}
 
     # ------------------------------------------------------------------ helpers
 
@@ -165,8 +188,17 @@ class Protocol:
         for key in ("train", "val", "map_dir"):
             if not data[key]:
                 raise ConfigError(f"config: 'data.{key}' is not set")
-            if not Path(data[key]).is_dir():
-                raise ConfigError(f"config: data.{key}: {data[key]} is not a directory")
+        for key, folder in [("train", f) for f in train_folders(self.cfg)] + [("val", data["val"]),
+                                                                              ("map_dir", data["map_dir"])]:
+            if not Path(folder).is_dir():
+                raise ConfigError(f"config: data.{key}: {folder} is not a directory")
+        val = Path(data["val"]).resolve()
+        for folder in train_folders(self.cfg):
+            if Path(folder).resolve() == val:
+                raise ConfigError(f"config: data.train holds {folder}, the reported split data.val: the dev split "
+                                  "carved from it would select on the reported split")
+        if len(set(map(str, train_folders(self.cfg)))) != len(train_folders(self.cfg)):
+            raise ConfigError(f"config: data.train names a folder twice: {train_folders(self.cfg)}")
 
     def run_stage(self, name: str, work: Callable[[], dict | None], everyone: bool = False) -> None:
         """Run ``work`` unless the manifest says ``name`` is done; record its time and status.
@@ -206,12 +238,13 @@ class Protocol:
                           num_workers=workers)
 
     def fit_stage(self, name: str, modules: list[torch.nn.Module], step: Callable, batches: Callable, epochs: int,
-                  lr: float, grad_clip: float | None, seed: int | None = None, module: torch.nn.Module | None = None,
-                  distributed: bool = True, prepare: Callable[[], None] | None = None,
-                  after_backward: Callable[[dict], None] | None = None) -> None:
-        """Train (or resume, or load) stage ``name`` (see :func:`~fsn_plugin.protocol.training.fit`); data
-        parallel over the engine's ranks unless ``distributed`` is False (rank 0 alone: the APM's);
-        ``prepare()`` runs first when the stage trains."""
+                  lr: float, grad_clip: float | None, select: Callable[[], float], seed: int | None = None,
+                  module: torch.nn.Module | None = None, distributed: bool = True,
+                  prepare: Callable[[], None] | None = None, after_backward: Callable[[dict], None] | None = None) -> None:
+        """Train (or resume, or load) stage ``name`` (see :func:`~fsn_plugin.protocol.training.fit`) up to
+        ``epochs`` under the convergence rule on ``select`` (:meth:`dev_minfde`); data parallel over the
+        engine's ranks unless ``distributed`` is False (rank 0 alone: the APM's); ``prepare()`` runs first
+        when the stage trains. The manifest records the stage's dev curve, stopping and kept epochs."""
         path = self.ckpt / f"{name}.pt"
 
         def work():
@@ -219,12 +252,13 @@ class Protocol:
                 prepare()
             history = fit(name, modules, step, batches, epochs=epochs, lr=lr,
                           weight_decay=self.cfg["train"]["weight_decay"], grad_clip=grad_clip, checkpoint=path,
-                          seed=self.seed if seed is None else seed, module=module,
-                          engine=self.engine if distributed else Engine(), loggers=self.loggers,
+                          seed=self.seed if seed is None else seed, select=select, rule=Convergence.of(self.cfg),
+                          module=module, engine=self.engine if distributed else Engine(), loggers=self.loggers,
                           progress=not self.quiet and self.engine.is_main, log=self.log,
                           on_epoch=lambda e, record: self.manifest.progress(name, epochs_done=e + 1),
                           after_backward=after_backward)
-            return {"checkpoint": str(path.relative_to(self.run_dir)), "final": history[-1]}
+            return {"checkpoint": str(path.relative_to(self.run_dir)), "final": history[-1], "budget": epochs,
+                    **outcome(history)}
 
         self.run_stage(name, work, everyone=distributed)
         load_trained(modules, path)
@@ -239,21 +273,42 @@ class Protocol:
 
         def work():
             reader = make_reader(data["format"], map_dir=data["map_dir"], radius_m=data["radius_m"])
+            listed = {"train": [f for folder in train_folders(self.cfg) for f in reader.files(folder)],
+                      "val": reader.files(data["val"])}
+            listed = {split: files[: data[f"max_{split}"]] if data[f"max_{split}"] else files
+                      for split, files in listed.items()}
+            shared = sorted({f.resolve() for f in listed["val"]} & {f.resolve() for f in listed["train"]})
+            if shared:
+                raise ConfigError(f"config: data.val and data.train both hold {shared[0]} ({len(shared)} shared "
+                                  "files): the reported split must not be trained or selected on")
             records = {}
-            for split in ("train", "val"):
-                files = reader.files(data[split])
-                files = files[: data[f"max_{split}"]] if data[f"max_{split}"] else files
+            for split, files in listed.items():
                 summary = prepare(reader, files, cache / split, workers=data["workers"], lenient=data["lenient"],
                                   progress=not self.quiet, log=self.log)
                 records[split] = {"read": summary.read, "kept": summary.kept, "skipped": dict(summary.skipped)}
-            return {"records": records}
+            return {"records": records, "dev_scenes": int(self._carve(SceneCache(cache / "train")).sum())}
 
         self.run_stage("data", work)
-        self.train, self.val = self._samples(cache / "train"), self._samples(cache / "val")
+        scenes = SceneCache(cache / "train")
+        held = self._carve(scenes)
+        self.train = self._samples(scenes.subset(np.flatnonzero(~held).tolist()))
+        self.dev = self._samples(scenes.subset(np.flatnonzero(held).tolist()))
+        self.val = self._samples(SceneCache(cache / "val"))
+        self.log(f"train {len(self.train)} scenes, dev {len(self.dev)} (held out for stopping), val {len(self.val)}")
 
-    def _samples(self, cache_dir: Path) -> SampleSet:
+    def _carve(self, scenes: SceneCache) -> np.ndarray:
+        """[scenes] bool: the train cache's scenes of the dev split (:func:`dev_scenes`)."""
+        fraction = self.cfg["converge"]["dev_fraction"]
+        held = dev_scenes([scenes[i].scene_id for i in range(len(scenes))], fraction)
+        if not held.any() or held.all():
+            raise ConfigError(f"config: converge.dev_fraction {fraction} carves {int(held.sum())} of the "
+                              f"{len(scenes)} train scenes into the dev split: both parts need scenes (more train "
+                              "data, or another fraction)")
+        return held
+
+    def _samples(self, scenes: SceneCache) -> SampleSet:
         transform = lambda scene: self.manager.hook.fsn_transform(scene=scene, options=self.options)  # noqa: E731
-        return SampleSet(SceneCache(cache_dir), transform, self.cfg["data"]["in_memory"], not self.quiet)
+        return SampleSet(scenes, transform, self.cfg["data"]["in_memory"], not self.quiet)
 
     def stage_backbone(self, name: str, horizon: int) -> BackboneView:
         """The backbone trained at ``horizon`` with its own loss: the IR model or one IT model."""
@@ -268,8 +323,22 @@ class Protocol:
 
         self.fit_stage(name, [view.model], step,
                        lambda e: self._loader(self.train, train["batch_size"], stage_seed(self.seed, name, e)),
-                       train["epochs"], train["lr"], train["grad_clip"])
+                       train["epochs"], train["lr"], train["grad_clip"], self.backbone_minfde(view, horizon))
         return view
+
+    def backbone_minfde(self, view: BackboneView, horizon: int) -> Callable[[], float]:
+        """The selection metric of a backbone trained at ``horizon``: its dev minFDE at ``horizon``."""
+        return self.dev_minfde(view, lambda batch: {horizon: view.backbone_prediction(batch)}, [horizon])
+
+    def bank_minfde(self, fsn: FlexiSteps) -> Callable[[], float]:
+        """The selection metric of FSN and the label bank: the mean over ``horizons.labels`` (the horizons the
+        APM chooses from) of each sub-decoder's dev minFDE at its horizon."""
+        horizons = self.cfg["horizons"]["labels"]
+
+        def predict(batch):
+            latent, call = fsn.backbone.encode(batch)
+            return {h: fsn.decode(batch, latent, call, h).prediction for h in horizons}
+        return self.dev_minfde(fsn.backbone, predict, horizons)
 
     def eval_batches(self, samples: SampleSet, shard: bool = False):
         """Evaluation batches of ``samples`` in order, on the device: ``(batch, sample indices)``; with
@@ -279,6 +348,30 @@ class Protocol:
             self._loader(torch.utils.data.Subset(samples, self.engine.block(len(samples), size)), size)
         for batch, _, index in loader:
             yield self.to_device(batch), index
+
+    def dev_minfde(self, view: BackboneView, predict: Callable[[Any], dict[int, Prediction]], horizons: list[int],
+                   distributed: bool = True) -> Callable[[], float]:
+        """A stage's selection metric: the mean over ``horizons`` h of the dev split's focal minFDE at h (m)
+        of ``predict(batch) -> {h: prediction}``, ``view`` giving the targets. Under N processes each rank
+        scores its block of the dev split and the sums are added over ranks (unless ``distributed`` is
+        False: a stage of rank 0 alone), so every rank gets the same value."""
+        def metric() -> float:
+            sums = torch.zeros(len(horizons), 2, dtype=torch.float64, device=self.device)
+            batches = self.eval_batches(self.dev, shard=distributed) if distributed else \
+                ((self.to_device(b), i) for b, _, i in self._loader(self.dev, self.cfg["eval"]["batch_size"]))
+            for batch, _ in batches:
+                target, by_horizon = view.targets(batch), predict(batch)
+                for row, h in enumerate(horizons):
+                    fde = agent_errors(by_horizon[h].traj, target.future, [h], target.valid)["minFDE"][target.eval_mask, 0]
+                    fde = fde[torch.isfinite(fde)]
+                    sums[row] += torch.stack([fde.sum(), fde.new_tensor(float(len(fde)))])
+            if distributed:
+                sums = self.engine.all_sum(sums)
+            if (sums[:, 1] == 0).any():
+                raise ConfigError(f"the dev split ({len(self.dev)} scenes) has no scored agent at some horizon of "
+                                  f"{horizons}: set a larger converge.dev_fraction or give more train data")
+            return float((sums[:, 0] / sums[:, 1]).mean())
+        return metric
 
     def label_predictions(self, it: dict[int, BackboneView], ir: BackboneView,
                            bank: FSNModel | None) -> Callable[[object], dict[int, Prediction]]:
@@ -345,11 +438,11 @@ class Protocol:
 
         self.fit_stage("label_bank", [bank.backbone, bank.fsn], step,
                        lambda e: self._loader(self.train, train["batch_size"], stage_seed(self.seed, "label_bank", e)),
-                       cfg["epochs"], cfg["lr"] or train["lr"], train["grad_clip"], module=bank)
+                       cfg["epochs"], cfg["lr"] or train["lr"], train["grad_clip"], self.bank_minfde(bank.fsn), module=bank)
         return bank
 
     def stage_labels(self, predict: Callable, targets: Callable, name: str = "labels") -> dict[str, dict[str, Labels]]:
-        """``labels[score][split]``: every agent's best horizon (Eq. 8) for each score of the ablation, from
+        """``labels[score][split]`` (split: train, dev, val): every agent's best horizon (Eq. 8) for each score of the ablation, from
         the predictions of ``predict`` (:meth:`label_predictions`);
         ``labels["full_future"][split]``: whether each agent's ground truth covers all F steps.
 
@@ -364,7 +457,7 @@ class Protocol:
         @torch.no_grad()
         def work():
             saved, histogram = {}, {}
-            for split, samples in (("train", self.train), ("val", self.val)):
+            for split, samples in (("train", self.train), ("dev", self.dev), ("val", self.val)):
                 per_score, full = self._label_split(samples, predict, targets)
                 saved[f"sizes/{split}"] = torch.tensor([len(t) for t in full])
                 saved[f"full_future/{split}"] = torch.cat(full)
@@ -379,7 +472,7 @@ class Protocol:
         self.run_stage(name, work, everyone=True)  # sharded by sample over the ranks
         saved = load_checkpoint(path)
         return {key: {split: list(saved[f"{key}/{split}"].split(saved[f"sizes/{split}"].tolist()))
-                      for split in ("train", "val")} for key in [*scores, "full_future"]}
+                      for split in ("train", "dev", "val")} for key in [*scores, "full_future"]}
 
     def _flexisteps(self, ir: BackboneView) -> FSNModel:
         """A fresh FSN model: a copy of the IR backbone with an APM and a bank attached; the bank is a copy
@@ -394,29 +487,40 @@ class Protocol:
             fsn.warm_start_bank()
         return FSNModel(model, fsn)
 
-    def stage_apm(self, name: str, view: BackboneView, apm: APMHead, labels: Labels, seed: int | None = None) -> None:
-        """Train ``apm`` on the frozen latents of ``view``'s encoder over the train split (Eqs. 11-14)."""
+    def stage_apm(self, name: str, view: BackboneView, apm: APMHead, labels: dict[str, Labels],
+                  seed: int | None = None) -> None:
+        """Train ``apm`` on the frozen latents of ``view``'s encoder over the train split (Eqs. 11-14);
+        ``labels[split]`` for ``train`` and ``dev``, where its own loss is the selection metric."""
         cfg = self.cfg["apm"]
-        dataset = None
+        data = {}
+
+        def latents(split):  # encoded only when this stage trains, once per encoder and split
+            if split not in data:
+                data[split] = (self._latents(view, split), torch.cat(labels[split]).to(self.device))
+            return data[split]
 
         def batches(epoch):
-            nonlocal dataset
-            if dataset is None:  # encoded only when this stage trains, once per encoder
-                dataset = torch.utils.data.TensorDataset(self._train_latents(view), torch.cat(labels).to(self.device))
             generator = torch.Generator().manual_seed(stage_seed(self.seed if seed is None else seed, name, epoch))
-            return DataLoader(dataset, batch_size=cfg["batch_size"], shuffle=True, generator=generator)
+            return DataLoader(torch.utils.data.TensorDataset(*latents("train")), batch_size=cfg["batch_size"],
+                              shuffle=True, generator=generator)
 
-        self.fit_stage(name, [apm], lambda b, forward: apm.loss(forward(b[0]), b[1]), batches, cfg["epochs"], cfg["lr"], None,
-                       seed=seed, distributed=False)
+        def dev_loss() -> float:
+            latent, label = latents("dev")
+            return float(apm.loss(apm(latent), label)["total"])
+
+        self.fit_stage(name, [apm], lambda b, forward: apm.loss(forward(b[0]), b[1]), batches, cfg["epochs"], cfg["lr"],
+                       None, dev_loss, seed=seed, distributed=False)
 
     @torch.no_grad()
-    def _train_latents(self, view: BackboneView) -> torch.Tensor:
-        """[N_train, D] latents of every train agent under ``view``'s (frozen, eval-mode) encoder."""
-        key = id(view.model)
-        if key not in self._latents:
+    def _latents(self, view: BackboneView, split: str) -> torch.Tensor:
+        """[N, D] latents of every agent of ``split`` (``train`` or ``dev``) under ``view``'s (frozen,
+        eval-mode) encoder."""
+        key = (id(view.model), split)
+        if key not in self._latents_of:
             view.model.eval()
-            self._latents[key] = torch.cat([view.encode(batch)[0] for batch, _ in self.eval_batches(self.train)])
-        return self._latents[key]
+            samples = self.train if split == "train" else self.dev
+            self._latents_of[key] = torch.cat([view.encode(batch)[0] for batch, _ in self.eval_batches(samples)])
+        return self._latents_of[key]
 
     def finetune_batches(self, seed: int, labels: Labels | None = None) -> Callable:
         """The fine-tuning schedule's batches per epoch: the same data order for IR+ft and every FSN model
@@ -439,14 +543,18 @@ class Protocol:
                                       reduce=self.engine.reduce())
 
         self.fit_stage(name, [view.model], step, self.finetune_batches(seed), self.cfg["fsn"]["epochs"],
-                       self.finetune_lr(), self.cfg["train"]["grad_clip"], seed=seed)
+                       self.finetune_lr(), self.cfg["train"]["grad_clip"], self.backbone_minfde(view, self.F), seed=seed)
         return view
 
-    def apm_labels(self, labels: Labels, full_future: Labels) -> Labels:
-        """The APM's training labels: censored agents' labels dropped (-1) when ``labels.full_future_only``."""
-        if not self.cfg["labels"]["full_future_only"]:
-            return labels
-        return [torch.where(full, label, -1) for label, full in zip(labels, full_future)]
+    def apm_labels(self, labels: dict[str, dict[str, Labels]], score: str) -> dict[str, Labels]:
+        """The APM's labels of ``score`` on the train and dev splits (of :meth:`stage_labels`' ``labels``):
+        censored agents' labels dropped (-1) when ``labels.full_future_only``."""
+        kept = {}
+        for split in ("train", "dev"):
+            by_sample, full = labels[score][split], labels["full_future"][split]
+            kept[split] = [torch.where(f, label, -1) for label, f in zip(by_sample, full)] \
+                if self.cfg["labels"]["full_future_only"] else by_sample
+        return kept
 
     def stage_fsn(self, name: str, seed: int, ir: BackboneView, pretrained_apm: APMHead, labels: Labels,
                   lambda_kl: float, epochs: int | None = None) -> FlexiSteps:
@@ -471,7 +579,7 @@ class Protocol:
                            reduce=self.engine.reduce(), **options)
 
         self.fit_stage(name, [model, fsn], step, self.finetune_batches(seed, labels), epochs or cfg["epochs"], self.finetune_lr(),
-                       self.cfg["train"]["grad_clip"], seed=seed, module=fsn_model, prepare=prepare)
+                       self.cfg["train"]["grad_clip"], self.bank_minfde(fsn), seed=seed, module=fsn_model, prepare=prepare)
         fsn.apm.requires_grad_(True)
         return fsn
 
@@ -492,7 +600,7 @@ class Protocol:
         label_predictions = self.label_predictions(it, ir, bank)
         labels = self.stage_labels(label_predictions, ir.targets)
         main_score = self.cfg["labels"]["score"]
-        apm_labels = {s: self.apm_labels(labels[s]["train"], labels["full_future"]["train"]) for s in self._scores()}
+        apm_labels = {s: self.apm_labels(labels, s) for s in self._scores()}
         pretrained = {}
         for score in self._scores():
             torch.manual_seed(stage_seed(self.seed, f"apm_{score}"))
@@ -530,7 +638,7 @@ class Protocol:
     def _evaluated(self, models: dict) -> list[Evaluated]:
         """Every Table 1 and Table 2 model as :class:`Evaluated` (CV, IT, IR, IR+ft and FSN per seed)."""
         horizons = self.eval_horizons
-        it, window = models["it"], self.cfg["eval"]["cv_window"]
+        it = models["it"]
         it_of = {h: int(round_up(torch.tensor([h]), sorted(it))[0]) for h in horizons}
 
         def backbone(view):
@@ -540,14 +648,6 @@ class Protocol:
             return [(it[f].backbone_prediction(batch), [h for h in horizons if it_of[h] == f])
                     for f in sorted(set(it_of.values()))], None
 
-        def cv(batch):
-            target = models["ir"].targets(batch)
-            if target.history is None:  # an adapter without histories in its targets: no CV row
-                return [], None
-            traj = constant_velocity(target.history, target.history_valid, self.F, window)
-            one = torch.zeros(len(traj), 1, device=traj.device)
-            return [(Prediction(traj, one, torch.full((len(traj),), self.F, device=traj.device)), horizons)], None
-
         def fsn_rows(fsn: FlexiSteps, apm: APMHead):
             def predict(batch):
                 latent, call = fsn.backbone.encode(batch)
@@ -556,12 +656,24 @@ class Protocol:
                 return fixed, (fsn.decode(batch, latent, call, chosen).prediction, chosen)
             return predict
 
-        rows = [Evaluated("IT", it_rows), Evaluated("IR", backbone(models["ir"])), Evaluated("CV", cv)]
+        rows = [Evaluated("IT", it_rows), Evaluated("IR", backbone(models["ir"])), self.cv_row(models["ir"], horizons)]
         rows += [Evaluated(f"IR+ft/s{seed}", backbone(view)) for seed, view in models["irft"].items()]
         for variant, entry in models["variants"].items():
             rows += [Evaluated(f"FSN/{variant}/s{seed}", fsn_rows(fsn, entry["apm"][seed]))
                      for seed, fsn in entry["fsn"].items()]
         return rows
+
+    def cv_row(self, view: BackboneView, horizons: list[int]) -> Evaluated:
+        """The constant-velocity reference (``eval.cv_window``) scored at ``horizons``, ``view`` giving the
+        targets (an adapter without histories in its targets gets no CV predictions)."""
+        def cv(batch):
+            target = view.targets(batch)
+            if target.history is None:
+                return [], None
+            traj = constant_velocity(target.history, target.history_valid, self.F, self.cfg["eval"]["cv_window"])
+            one = torch.zeros(len(traj), 1, device=traj.device)
+            return [(Prediction(traj, one, torch.full((len(traj),), self.F, device=traj.device)), horizons)], None
+        return Evaluated("CV", cv)
 
     @property
     def eval_horizons(self) -> list[int]:
@@ -660,15 +772,22 @@ class Protocol:
         from fsn_plugin.protocol.summary import summarize
 
         meta = self._meta(models, split)
-        histogram = self.manifest.data["stages"]["labels"]["histogram"]
+        stages = self.manifest.data["stages"]
+        histogram = stages["labels"]["histogram"]
         figures = out_dir / "figures.json"
         if not figures.exists():  # an earlier version kept them in results.json
             figures = out_dir / "results.json"
         figures = json.loads(figures.read_text())
-        results = {"meta": meta, "summary": summarize(read_columns(out_dir / "per_agent.npz"), meta),
+        columns = read_columns(out_dir / "per_agent.npz")
+        convergence = gate("IR", "IR+ft", focal_minfde(columns, "IR", self.F),
+                           focal_minfde(columns, "CV", self.F) if "minFDE/CV" in columns else None,
+                           control_minus_base(columns, "IR+ft", "IR"), self.F, stages["ir"],
+                           stages["data"].get("dev_scenes"))
+        results = {"meta": meta, "summary": summarize(columns, meta), "gate": convergence,
                    "figures": figures["figures"] if isinstance(figures, dict) else figures,
                    "labels_train": {s: histogram[f"{s}/train"] for s in self._scores()}}
         atomic_write_json(out_dir / "results.json", results)
+        atomic_write_json(out_dir / "gate.json", convergence)
         results = report.load_results(out_dir / "results.json")
         report.write_all(results, name, out_dir, self.cfg["output"]["plots"], manifest, log=self.log)
         return results
@@ -713,7 +832,7 @@ class Protocol:
         summary = prepare(reader, reader.files(str(data)), out_dir / "cache", workers=self.cfg["data"]["workers"],
                           lenient=self.cfg["data"]["lenient"], progress=not self.quiet, log=self.log)
         self.log(f"{name}: read {summary.read}, kept {summary.kept}, skipped {dict(summary.skipped)}")
-        samples = self._samples(out_dir / "cache")
+        samples = self._samples(SceneCache(out_dir / "cache"))
         models = self.build()
         if test:
             self._write_predictions(models, samples, out_dir / "predictions.npz")

@@ -60,9 +60,11 @@ class Harness(Protocol):
     def finetune(self, name: str, seed: int, modules: list[nn.Module], step: Callable, *, repeat: int = 1,
                  module: nn.Module | None = None, after_backward: Callable[[dict], None] | None = None,
                  prepare: Callable[[], None] | None = None, labels: list[Tensor] | None = None) -> None:
-        """Train stage ``name`` (resumable) for ``compare.epochs`` x ``repeat`` epochs at ``fsn.lr`` (else ``train.lr``) in the data
-        order of ``seed``; ``step(item, forward)`` as :func:`fsn_plugin.protocol.training.fit` takes it, ``item =
-        (batch on the device, labels or None, sample indices)``."""
+        """Train stage ``name`` (resumable) for up to ``compare.epochs`` x ``repeat`` epochs at ``fsn.lr`` (else
+        ``train.lr``) in the data order of ``seed``, stopping by the convergence rule on the dev minFDE at F of
+        the backbone ``modules[0]`` (its own prediction of full histories); ``step(item, forward)`` as
+        :func:`fsn_plugin.protocol.training.fit` takes it, ``item = (batch on the device, labels or None,
+        sample indices)``."""
 
     def truncate(self, view: BackboneView, batch: Any, steps: Tensor | int) -> Any:
         """``batch`` with each agent seen for its last ``steps`` ([N] or one int) history steps only."""
