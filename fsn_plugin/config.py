@@ -25,6 +25,9 @@ DEFAULTS: dict[str, Any] = {
     "name": "run",
     "seed": 0,  # IR, IT, labels and the pre-trained APM
     "seeds": None,  # IR+ft and Table 1's FSN (with its APM refit) repeat under each; default [seed]
+    # base_seeds: the base (IR; orig in a comparison) trains under each of seeds too, and each seed's
+    # control and models start from that seed's base (the intervals then include the base's variance)
+    "base_seeds": False,
     "device": "cpu",
     "adapter": "example",
     "model": {},
@@ -143,7 +146,7 @@ def _flags(value: Any) -> str | None:
 
 # the rule of every key that CHOICES and the checks in _validate do not cover
 RULES: dict[str, Callable[[Any], str | None]] = {
-    "seed": _number(int, 0),
+    "seed": _number(int, 0), "base_seeds": _flag,
     "adapter": _text(),
     "data.train": lambda value: None if value is None or isinstance(value, str) or (
         isinstance(value, list) and value and all(isinstance(v, str) for v in value)) else
@@ -459,7 +462,7 @@ def stage_keys(stage: str, config: dict) -> dict[str, Any]:
     A strategy's section (``lakd.*``) determines only the stages named after it (``lakd_s0``,
     ``lakd_s0_labels``, ...) and the comparison's ``matrix``; :data:`MATRIX_KEYS` only ``matrix``.
     """
-    names = DATA_KEYS if stage == "data" else BACKBONE_KEYS if re.fullmatch(r"ir|it\d+", stage) else None
+    names = DATA_KEYS if stage == "data" else BACKBONE_KEYS if re.fullmatch(r"ir(_s\d+)?|it\d+", stage) else None
     owner = stage.split("_")[0]
     foreign = () if stage == "matrix" else \
         MATRIX_KEYS + tuple(section for section in strategy_sections() if section != owner)

@@ -195,3 +195,25 @@ def test_a_run_whose_control_cannot_move_passes_the_gate(synthetic_data, tmp_pat
     assert verdict["converged"] is True and verdict["control_gain_30"]["mean"] == pytest.approx(0, abs=1e-6)
     assert "Not converged" not in (run / "table1.md").read_text()
 
+
+
+def test_with_base_seeds_each_seed_fine_tunes_its_own_base(synthetic_data, tmp_path):
+    path = tiny_config(synthetic_data, tmp_path, name="based", horizons={"it": [30]}, fsn={"epochs": 1},
+                       ablation={"scores": ["frechet"], "kl": [True], "seeds": [0]}, output={"plots": False})
+    done = fsn("run", path, "--quiet", "-o", "base_seeds=true")
+    assert done.returncode == 0, done.stderr
+    run = tmp_path / "based"
+    stages = json.loads((run / "manifest.json").read_text())["stages"]
+    kept = {name: dict(stages[name]["curve"])[stages[name]["best_epoch"]] for name in ("ir", "ir_s1")}
+    assert kept["ir"] != kept["ir_s1"]  # two trainings
+    for seed, base in ((0, "ir"), (1, "ir_s1")):  # IR+ft of seed s starts where seed s's base stopped
+        assert dict(stages[f"irft_s{seed}"]["curve"])[0] == pytest.approx(kept[base], rel=1e-9)
+    columns = np.load(run / "per_agent.npz")
+    assert {"minFDE/IR/s0", "minFDE/IR/s1"} <= set(columns.files) and "minFDE/IR" not in columns.files
+    summary = json.loads((run / "results.json").read_text())["summary"]
+    assert summary["table1"]["IR"]["30"]["seeds"] == 2 and summary["table1"]["IR"]["30"]["minFDE"][1] is not None
+    verdict = json.loads((run / "gate.json").read_text())
+    focal, at = columns["focal"], columns["horizons"].tolist().index(30)
+    expected = np.mean([np.nanmean(columns[f"minFDE/IR+ft/s{s}"][focal, at] - columns[f"minFDE/IR/s{s}"][focal, at])
+                        for s in (0, 1)])
+    assert verdict["control_gain_30"]["mean"] == pytest.approx(expected)

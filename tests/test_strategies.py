@@ -56,6 +56,13 @@ def test_a_comparison_run_trains_every_strategy_and_its_control_and_fills_the_ma
     assert summary["strategies"]["lakd"]["cost"] == 1 + 3 and summary["strategies"]["orig"]["cost"] == 1
     text = (compared / "comparison.md").read_text()
     assert "reported by LaKD" in text and "| fsn+lakd" in text
+    # the gate reads orig against orig+ft on full histories at F, and the page ends with it
+    verdict = json.loads((compared / "gate.json").read_text())
+    assert verdict == summary["gate"] and (verdict["base"], verdict["control"]) == ("orig", "orig+ft")
+    cells = summary["strategies"]["orig+ft"]["vs_reference"]["cells"]["20"]["30"]["minFDE"]
+    assert verdict["control_gain_30"]["mean"] == pytest.approx(cells["mean"])
+    assert verdict["curve"] == stages["ir"]["curve"] and verdict["cv_minfde_30"] > 0
+    assert "## Convergence gate" in text and (text.startswith("**Not converged") != verdict["converged"])
 
 
 def test_strategies_see_history_only_through_truncation(compared):
@@ -165,27 +172,44 @@ def test_the_documented_third_party_strategy_joins_through_the_entry_point_group
 # ---------------------------------------------------------------- LaKD's parts against direct computations
 
 
-def test_soft_mask_importance_is_the_gradient_of_a_unit_gate():
-    """|dL/dg_j| of a gate g = 1 on each output unit, computed by autograd, equals the weight-gradient form."""
+def test_soft_mask_masks_by_the_earlier_variants_importance_and_then_adds_its_own():
+    """Eq. 7 scales by the importance accumulated before this update (none at the first), Eq. 4's importance is
+    |dL/dg| of a gate g = 1 on each output unit (autograd below), Eq. 5 normalises it per layer, Eq. 6 keeps
+    the element-wise max."""
     from fsn_plugin.strategies.lakd import SoftMask
 
     torch.manual_seed(0)
     layer = nn.Linear(5, 4)
-    x = torch.randn(7, 5)
-    gate = torch.ones(4, requires_grad=True)
-    loss = ((layer(x) * gate) ** 3).sum()
-    loss.backward()
-    expected = gate.grad.abs() / gate.grad.abs().max()
-    model = nn.Sequential(layer)
-    mask = SoftMask(model)
-    grad_w, grad_b = layer.weight.grad.clone(), layer.bias.grad.clone()
+    mask = SoftMask(nn.Sequential(layer))
+
+    def gradients(x):
+        layer.zero_grad()
+        gate = torch.ones(4, requires_grad=True)
+        ((layer(x) * gate) ** 3).sum().backward()
+        z = (gate.grad.abs() - gate.grad.abs().mean()) / gate.grad.abs().std()
+        return layer.weight.grad.clone(), layer.bias.grad.clone(), (torch.tanh(z) + 1) / 2
+
+    grad_w, grad_b, first = gradients(torch.randn(7, 5))
     mask.apply_(0.5)
-    assert torch.allclose(mask.importance_0, expected, atol=1e-6)
-    assert torch.allclose(layer.weight.grad, grad_w * (1 - 0.5 * expected)[:, None], atol=1e-6)
-    assert torch.allclose(layer.bias.grad, grad_b * (1 - 0.5 * expected), atol=1e-6)
-    layer.weight.grad.mul_(0.0), layer.bias.grad.mul_(0.0)  # a later step with no gradient keeps the running max
-    mask.apply_(0.0)
-    assert torch.allclose(mask.importance_0, expected, atol=1e-6)
+    assert torch.equal(layer.weight.grad, grad_w) and torch.equal(layer.bias.grad, grad_b)  # I^(0) = 0
+    assert torch.allclose(mask.importance_0, first, atol=1e-6)
+    grad_w, grad_b, second = gradients(torch.randn(7, 5))
+    mask.apply_(0.5)
+    assert torch.allclose(layer.weight.grad, grad_w * (1 - 0.5 * first)[:, None], atol=1e-6)
+    assert torch.allclose(layer.bias.grad, grad_b * (1 - 0.5 * first), atol=1e-6)
+    assert torch.allclose(mask.importance_0, torch.maximum(first, second), atol=1e-6)
+    mask.restart()
+    assert not mask.importance_0.any()
+
+
+def test_soft_mask_covers_attention_projections():
+    from fsn_plugin.strategies.lakd import SoftMask
+
+    attention = nn.MultiheadAttention(8, 2)
+    mask = SoftMask(nn.Sequential(attention))
+    assert [(type(m).__name__, w) for m, w, _ in mask.layers] == [("MultiheadAttention", "in_proj_weight"),
+                                                                   ("NonDynamicallyQuantizableLinear", "weight")]
+    assert mask.importance_0.shape == (24,)  # query, key and value rows
 
 
 @pytest.mark.parametrize("reg, gamma, xi", [(-0.3, -1.0, 0.3), (-2.5, -1.0, 1.0), (0.4, -1.0, 0.0), (-0.5, 2.0, -1.0)])
@@ -195,18 +219,22 @@ def test_soft_mask_strength_follows_the_paper(reg, gamma, xi):
     assert SoftMask.xi(reg, gamma) == pytest.approx(xi)
 
 
-def test_lakd_errors_and_kl_match_direct_computations():
-    from fsn_plugin.strategies.lakd import latent_kl, min_ade
+def test_lakd_distance_teacher_rule_and_kl_match_the_paper_on_hand_built_cases():
+    from fsn_plugin.strategies.lakd import latent_kl, sequential_teacher, trajectory_distance
 
     traj = torch.tensor([[[[0.0, 0.0], [1.0, 0.0]], [[0.0, 3.0], [0.0, 4.0]]]])  # [1, K=2, T=2, 2]
     future = torch.tensor([[[0.0, 0.0], [2.0, 0.0]]])
-    assert float(min_ade(traj, future, torch.tensor([[True, True]]))) == pytest.approx(0.5)
-    assert float(min_ade(traj, future, torch.tensor([[True, False]]))) == pytest.approx(0.0)
-    assert torch.isinf(min_ade(traj, future, torch.tensor([[False, False]]))).all()
-    teacher, student = torch.randn(3, 8), torch.randn(3, 8)
-    direct = torch.nn.functional.kl_div(student.log_softmax(-1), teacher.log_softmax(-1), log_target=True,
-                                        reduction="none").sum(-1)
-    assert torch.allclose(latent_kl(teacher, student, 1.0), direct, atol=1e-6)
+    # Eq. 2: min over modes of sqrt(sum of squared displacements): mode 1 gives sqrt(0 + 1), mode 2 sqrt(9 + 20)
+    assert float(trajectory_distance(traj, future, torch.tensor([[True, True]]))) == pytest.approx(1.0)
+    assert float(trajectory_distance(traj, future, torch.tensor([[True, False]]))) == pytest.approx(0.0)
+    assert torch.isinf(trajectory_distance(traj, future, torch.tensor([[False, False]]))).all()
+    # an agent distils when its current cut is worse than its good one; a tie or a better cut takes over
+    good, current = torch.tensor([1.0, 2.0, 1.0, 3.0]), torch.tensor([0.5, 3.0, 1.0, float("inf")])
+    assert sequential_teacher(good, current).tolist() == [False, True, False, False]
+    # Eq. 3: KL(V_m || V_good)
+    current_latent, good_latent = torch.randn(3, 8), torch.randn(3, 8)
+    direct = (current_latent.softmax(-1) * (current_latent.log_softmax(-1) - good_latent.log_softmax(-1))).sum(-1)
+    assert torch.allclose(latent_kl(current_latent, good_latent, 1.0), direct, atol=1e-6)
 
 
 def test_fit_runs_after_backward_between_the_backward_pass_and_the_optimizer_step(tmp_path):
@@ -291,8 +319,11 @@ class OneProcessHarness:
     """What lakd_step needs of a harness, for one process (the real one needs a run)."""
 
     F, history_steps, reduce = 30, 20, None
+    cfg = {"horizons": {"table": [10, 30]}}
 
     def truncate(self, view, batch, steps):
+        if isinstance(steps, int):  # as the real harness: one length for every agent
+            steps = torch.full((batch.num_nodes,), steps)
         return view.manager.hook.fsn_truncate_history(model=view.model, batch=batch, steps=steps)
 
     def random_lengths(self, view, batch, low, samples, draw=0):
@@ -305,32 +336,137 @@ class OneProcessHarness:
         return total / max(count, 1)
 
 
+def lakd_variants(example_model, example_batch, options, mask=None, variants=2):
+    """LaKD's first ``variants`` variants of one batch on a copy of the example model, each with its backward
+    and after-backward (no optimizer step): [(terms, {parameter: gradient})]."""
+    import copy
+
+    from fsn_plugin.backbone import BackboneView
+    from fsn_plugin.strategies.lakd import LaKD, SoftMask, lakd_step
+
+    model = copy.deepcopy(example_model)
+    view = BackboneView(model, "example")
+    mask = SoftMask(model) if mask else None
+    step, after_backward = lakd_step(OneProcessHarness(), view, {**LaKD.defaults, **options}, mask)
+    out = []
+    for m in range(variants):
+        model.zero_grad()
+        terms = step((example_batch, None, list(range(6)), m), model)
+        terms["total"].backward()
+        after_backward(terms)
+        out.append((terms, {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}))
+    return out
+
+
 @pytest.mark.parametrize("shift, masked", [(0.0, False), (-100.0, True)])
 def test_lakd_masks_gradients_only_while_its_regression_loss_is_negative(example_model, example_batch, monkeypatch,
                                                                         shift, masked):
     """The example's SmoothL1 is >= 0: xi = 0 and LaKD with masking steps exactly as without; shifted below 0
-    (as a Laplace NLL gets), xi = 1 and the most important units of every layer stop moving."""
-    import copy
-
+    (as a Laplace NLL gets), xi = 1 and, from the second variant on, the units the first found important
+    stop moving (every linear layer)."""
     import fsn_example.plugin
-    from fsn_plugin.backbone import BackboneView
-    from fsn_plugin.strategies.lakd import LaKD, SoftMask, lakd_step
 
     loss = fsn_example.plugin.best_mode_loss
     monkeypatch.setattr(fsn_example.plugin, "best_mode_loss", lambda *a: {**(t := loss(*a)), "reg": t["reg"] + shift})
-    updated = {}
-    for soft_mask in (False, True):
-        model = copy.deepcopy(example_model)
-        view = BackboneView(model, "example")
-        mask = SoftMask(model) if soft_mask else None
-        step, after_backward = lakd_step(OneProcessHarness(), view, {**LaKD.defaults, "soft_mask": soft_mask}, mask)
-        terms = step((example_batch, None, list(range(6))), model)
-        terms["total"].backward()
-        after_backward(terms)
-        assert float(terms["xi"]) == (1.0 if masked and soft_mask else 0.0)
-        updated[soft_mask] = {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
-    linear = {f"{name}.{leaf}" for name, module in example_model.named_modules() if isinstance(module, nn.Linear)
-              for leaf in ("weight", "bias")}
-    assert updated[False].keys() == updated[True].keys() and linear & updated[False].keys()
-    for name, grad in updated[False].items():
-        assert torch.equal(grad, updated[True][name]) != (masked and name in linear), name
+    plain = lakd_variants(example_model, example_batch, {"soft_mask": False})
+    soft = lakd_variants(example_model, example_batch, {"soft_mask": True}, mask=True)
+    assert [float(t["xi"]) for t, _ in soft] == [1.0 if masked else 0.0] * 2
+    from fsn_plugin.strategies.lakd import unit_layers
+
+    names = {id(module): name for name, module in example_model.named_modules()}
+    linear = {f"{names[id(module)]}.{leaf}" for module, weight, bias in unit_layers(example_model)
+              for leaf in (weight, bias) if leaf}
+    assert "encoder.map_attention.in_proj_weight" in linear  # attention projections are units too
+    for m, changed in ((0, False), (1, masked)):  # the first variant has no earlier importance to mask by
+        (_, without), (_, with_mask) = plain[m], soft[m]
+        assert without.keys() == with_mask.keys() and linear & without.keys()
+        for name, grad in without.items():
+            assert torch.equal(grad, with_mask[name]) != (changed and name in linear), (m, name)
+
+
+def test_lakd_later_variants_distil_into_the_agents_they_predict_worse(example_model, example_batch):
+    """Variant 1 has no teacher; variant 2's KL term is the mean over the agents whose cut is worse than their
+    first one, and it enters the loss with weight lakd.lambda_kl."""
+    (first, _), (second, _) = lakd_variants(example_model, example_batch, {"soft_mask": False, "lambda_kl": 2.0})
+    assert float(first["kl"].detach()) == 0.0 and float(second["kl"].detach()) > 0
+    for terms in (first, second):
+        expected = terms["reg"] + terms["cls"] + 2.0 * terms["kl"]
+        assert float(terms["total"].detach()) == pytest.approx(float(expected.detach()))
+
+
+def test_lakd_steps_every_batch_once_per_variant_in_a_row():
+    from fsn_plugin.protocol.harness import Repeated
+
+    items = [("a", 0), ("b", 1), ("c", 2), ("d", 3)]
+    assert [x[0] + str(x[-1]) for x in Repeated(items, 3, 1)][:6] == ["a0", "a1", "a2", "b0", "b1", "b2"]
+    grouped = list(Repeated(items, 2, 2))  # two micro-batches per optimizer step: the group repeats
+    assert [x[0] + str(x[-1]) for x in grouped] == ["a0", "b0", "a1", "b1", "c0", "d0", "c1", "d1"]
+    assert len(Repeated(items, 3, 2)) == 12
+
+
+def test_fln_trains_every_length_through_its_own_parameters_and_calibrates(example_model, example_batch):
+    """One FLN step: each trained length's per-length parameters get a gradient (the step switches length), and
+    the calibration term enters the loss with its weight."""
+    import copy
+
+    from fsn_plugin.backbone import BackboneView
+    from fsn_plugin.strategies.fln import FLN, fln_step, specialise
+
+    model = copy.deepcopy(example_model)
+    view = BackboneView(model, "example")
+    lengths = [3, 8, 20]
+    specialise(model, view.manager.hook.fsn_length_specific(model=model), lengths)
+    options = {**FLN.defaults, "calibration_weight": 3.0}
+    terms = fln_step(OneProcessHarness(), view, options, lengths)((example_batch, None, list(range(6))), model)
+    terms["total"].backward()
+    assert float(terms["calibration"].detach()) > 0
+    assert float(terms["total"].detach()) == pytest.approx(float((terms["reg"] + terms["cls"] + 3.0 * terms["calibration"]).detach()))
+    per_length = [m for m in model.modules() if type(m).__name__ == "_PerLength"]
+    assert per_length
+    for module in per_length:
+        for length in lengths:
+            grad = module.values[str(length)].grad
+            assert grad is not None and grad.abs().sum() > 0, length
+
+
+def test_fln_predicts_each_length_with_that_lengths_parameters(example_model, example_batch):
+    import copy
+
+    from fsn_plugin.backbone import BackboneView
+    from fsn_plugin.strategies.fln import fln_predictor, specialise
+
+    model = copy.deepcopy(example_model).eval()
+    view = BackboneView(model, "example")
+    specialise(model, view.manager.hook.fsn_length_specific(model=model), [3, 20])
+    predict = fln_predictor(OneProcessHarness(), view).predict
+    with torch.no_grad():
+        before = {length: predict(example_batch, length)[0][0].traj.clone() for length in (3, 20)}
+        for module in model.modules():
+            if type(module).__name__ == "_PerLength":
+                module.values["20"].add_(1.0)  # only the longest sub-network changes
+        assert torch.equal(predict(example_batch, 3)[0][0].traj, before[3])
+        assert not torch.equal(predict(example_batch, 20)[0][0].traj, before[20])
+
+
+def test_rm_trains_on_truncated_histories(example_model, example_batch, monkeypatch):
+    from fsn_plugin.backbone import BackboneView
+    from fsn_plugin.strategies.base import backbone_step
+    from fsn_plugin.strategies.rm import rm_step
+
+    harness, view = OneProcessHarness(), BackboneView(example_model, "example")
+    seen = []
+    monkeypatch.setattr(harness, "truncate", lambda v, b, steps: seen.append(steps) or OneProcessHarness.truncate(harness, v, b, steps))
+    full = backbone_step(harness, view)((example_batch, None, list(range(6))), example_model)
+    cut = rm_step(harness, view, 2)((example_batch, None, list(range(6))), example_model)
+    assert len(seen) == 1 and int(seen[0].max()) == 2 and float(cut["total"]) != float(full["total"])
+
+
+def test_reduce_mean_is_the_mean_over_ranks_whatever_their_counts():
+    from fsn_plugin.protocol.harness import Harness
+
+    harness = Harness.__new__(Harness)
+    other_rank = torch.tensor([4.0, 1.0], dtype=torch.float64)  # another rank's value and its count of 1
+    harness.reduce = lambda values: values + other_rank
+    assert float(harness.reduce_mean(torch.tensor(2.0))) == pytest.approx(3.0)
+    harness.reduce = None
+    assert float(harness.reduce_mean(torch.tensor(2.0))) == 2.0

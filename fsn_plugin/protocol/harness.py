@@ -14,6 +14,7 @@ then ``comparison.md`` / ``.csv`` / ``.json`` and the heat maps (:mod:`fsn_plugi
 from __future__ import annotations
 
 import copy
+import itertools
 from typing import Any
 
 import numpy as np
@@ -56,6 +57,8 @@ class Harness:
         self.manager = protocol.manager
         self.reduce = protocol.engine.reduce()
         self._backbones: dict[int, BackboneView] = {}
+        self._bases: dict[int, BackboneView] = {}
+        self.seed: int | None = None  # the seed being trained: orig() is its base (base_seeds)
         self._labels: dict[str, dict] = {}
         self.history_steps = int(protocol.val.scenes[0].num_observed)
         if not protocol.manager.hook.fsn_truncate_history.get_hookimpls():
@@ -65,7 +68,10 @@ class Harness:
     # ------------------------------------------------------------------ shared models
 
     def orig(self) -> BackboneView:
-        return self.backbone_at(self.F)
+        seed = self.seed if self.seed is not None else self.protocol.seed
+        if seed not in self._bases:
+            self._bases[seed] = self.protocol.stage_base(seed, self.backbone_at(self.F))
+        return self._bases[seed]
 
     def backbone_at(self, horizon: int) -> BackboneView:
         if horizon not in self._backbones:
@@ -79,16 +85,19 @@ class Harness:
     # ------------------------------------------------------------------ training
 
     def finetune(self, name, seed, modules, step, *, repeat=1, module=None, after_backward=None, prepare=None,
-                 labels=None) -> None:
+                 labels=None, updates=1) -> None:
         protocol = self.protocol
 
         def on_device(item, forward):
-            batch, batch_labels, index = item
+            batch, batch_labels, index, *update = item
             return step((protocol.to_device(batch), None if batch_labels is None else batch_labels.to(self.device),
-                         index), forward)
+                         index, *update), forward)
 
         view = BackboneView(modules[0], protocol.manager)
-        protocol.fit_stage(name, modules, on_device, protocol.finetune_batches(seed, labels),
+        batches = protocol.finetune_batches(seed, labels)
+        if updates > 1:
+            batches = (lambda every: lambda epoch: Repeated(every(epoch), updates, protocol.engine.accumulate))(batches)
+        protocol.fit_stage(name, modules, on_device, batches,
                            self.cfg["compare"]["epochs"] * repeat, protocol.finetune_lr(), self.cfg["train"]["grad_clip"],
                            protocol.backbone_minfde(view, self.F), seed=seed, module=module, prepare=prepare,
                            after_backward=after_backward)
@@ -148,6 +157,24 @@ class Harness:
         return fsn, shared["apm"]
 
 
+class Repeated:
+    """The items of ``items`` with each run of ``group`` consecutive items (one optimizer step's micro-batches)
+    repeated ``times`` times in a row, each item with its repeat's index appended: ``(*item, r)``."""
+
+    def __init__(self, items, times: int, group: int) -> None:
+        self.items, self.times, self.group = items, times, group
+
+    def __len__(self) -> int:
+        return len(self.items) * self.times
+
+    def __iter__(self):
+        source = iter(self.items)
+        while chunk := list(itertools.islice(source, self.group)):
+            for r in range(self.times):
+                for item in chunk:
+                    yield (*item, r)
+
+
 def plan(cfg: dict, harness: Harness) -> list[Strategy]:
     """The strategies of ``cfg["strategies"]`` in order, then the equal-compute controls they need that the
     list does not name (fewest passes first)."""
@@ -183,8 +210,12 @@ def run_comparison(protocol: Any) -> dict | None:
                           f"{cfg['compare']['lengths']}")
     trained: dict[str, dict[int, Trained]] = {}
     for strategy in strategies:
-        seeds = [protocol.seed] if strategy.shared_only else protocol.seeds
-        trained[strategy.name] = {seed: strategy.train(harness, seed) for seed in seeds}
+        seeds = protocol.seeds if not strategy.shared_only or (strategy.base and cfg["base_seeds"]) else [protocol.seed]
+        trained[strategy.name] = {}
+        for seed in seeds:
+            harness.seed = seed
+            trained[strategy.name][seed] = strategy.train(harness, seed)
+    harness.seed = None
 
     def row(model: Trained, length: int):
         return lambda batch: (model.predict(batch, length), None)
@@ -214,16 +245,18 @@ def run_comparison(protocol: Any) -> dict | None:
     columns = read_columns(path)
     summary = comparison.summarize_matrix(columns, meta)
     controls = [s.name for s in strategies if isinstance(s, Finetuned)]
-    summary["gate"] = orig_gate(protocol, columns, controls[0], sorted(trained[controls[0]]), H) if controls else None
+    summary["gate"] = orig_gate(protocol, columns, sorted(trained["orig"]), controls[0], sorted(trained[controls[0]]),
+                                H) if controls and "orig" in trained else None
     comparison.write_comparison(summary, protocol.run_dir, cfg["output"]["plots"])
     return summary
 
 
-def orig_gate(protocol: Any, columns: dict[str, np.ndarray], control: str, seeds: list[int], length: int) -> dict:
+def orig_gate(protocol: Any, columns: dict[str, np.ndarray], orig_seeds: list[int], control: str, seeds: list[int],
+              length: int) -> dict:
     """The convergence gate of ``orig`` against ``control`` (fewest passes first) on full histories."""
-    at = {"focal": columns["focal"], "horizons": columns["horizons"], "minFDE/CV": columns["minFDE/CV"],
-          "minFDE/orig": columns[f"minFDE/{comparison.model_key('orig', protocol.seed, length)}"]}
-    at |= {f"minFDE/{control}/s{s}": columns[f"minFDE/{comparison.model_key(control, s, length)}"] for s in seeds}
+    at = {"focal": columns["focal"], "horizons": columns["horizons"], "minFDE/CV": columns["minFDE/CV"]}
+    for model, its_seeds in (("orig", orig_seeds), (control, seeds)):
+        at |= {f"minFDE/{model}/s{s}": columns[f"minFDE/{comparison.model_key(model, s, length)}"] for s in its_seeds}
     stages = protocol.manifest.data["stages"]
     return gate("orig", control, focal_minfde(at, "orig", protocol.F), focal_minfde(at, "CV", protocol.F),
                 control_minus_base(at, control, "orig"), protocol.F, stages["ir"], stages["data"].get("dev_scenes"))

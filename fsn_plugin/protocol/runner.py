@@ -11,7 +11,8 @@
     apm_<variant>_s<seed> the variant's APM, refit on its final frozen encoder (``apm.refit``)
     eval              per-agent errors of every model on the val split (per_agent.npz), Table 1, Table 2
 
-Seeds: IR, IT, the labels and the pre-trained APMs train once (``seed``). IR+ft and Table 1's FSN (the
+Seeds: IR, IT, the labels and the pre-trained APMs train once (``seed``; with ``base_seeds`` IR also
+under every other seed s of ``seeds``, stage ``ir_s<s>``, and seed s's models start from it). IR+ft and Table 1's FSN (the
 main score with KL) repeat under each of ``seeds``; the other Table 2 rows under ``ablation.seeds``.
 Under one seed IR+ft and every FSN model see the train split in the same order.
 
@@ -310,9 +311,11 @@ class Protocol:
         transform = lambda scene: self.manager.hook.fsn_transform(scene=scene, options=self.options)  # noqa: E731
         return SampleSet(scenes, transform, self.cfg["data"]["in_memory"], not self.quiet)
 
-    def stage_backbone(self, name: str, horizon: int) -> BackboneView:
-        """The backbone trained at ``horizon`` with its own loss: the IR model or one IT model."""
-        torch.manual_seed(stage_seed(self.seed, name))
+    def stage_backbone(self, name: str, horizon: int, seed: int | None = None) -> BackboneView:
+        """The backbone trained at ``horizon`` with its own loss under ``seed`` (default ``seed``): the IR
+        model, one IT model, or (``base_seeds``) the IR model of another seed."""
+        seed = self.seed if seed is None else seed
+        torch.manual_seed(stage_seed(seed, name))
         view = BackboneView(self.manager.hook.fsn_build_model(options=self.options, horizon=horizon).to(self.device),
                             self.manager)
         train = self.cfg["train"]
@@ -322,9 +325,16 @@ class Protocol:
                                       reduce=self.engine.reduce())
 
         self.fit_stage(name, [view.model], step,
-                       lambda e: self._loader(self.train, train["batch_size"], stage_seed(self.seed, name, e)),
-                       train["epochs"], train["lr"], train["grad_clip"], self.backbone_minfde(view, horizon))
+                       lambda e: self._loader(self.train, train["batch_size"], stage_seed(seed, name, e)),
+                       train["epochs"], train["lr"], train["grad_clip"], self.backbone_minfde(view, horizon), seed=seed)
         return view
+
+    def stage_base(self, seed: int, ir: BackboneView) -> BackboneView:
+        """The base model ``seed``'s control and models start from: ``ir`` (the IR model), or with
+        ``base_seeds`` the IR model trained under ``seed`` (stage ``ir_s<seed>``; ``ir`` itself for ``seed``)."""
+        if not self.cfg.get("base_seeds") or seed == self.seed:
+            return ir
+        return self.stage_backbone(f"ir_s{seed}", self.F, seed=seed)
 
     def backbone_minfde(self, view: BackboneView, horizon: int) -> Callable[[], float]:
         """The selection metric of a backbone trained at ``horizon``: its dev minFDE at ``horizon``."""
@@ -591,7 +601,8 @@ class Protocol:
         return self.seeds if (score, kl) == (self.cfg["labels"]["score"], True) else self.ablation_seeds
 
     def build(self) -> dict:
-        """Train (or load) every model: ``ir``, ``it`` {f: view}, ``irft`` {seed: view}, ``variants`` {variant:
+        """Train (or load) every model: ``ir``, ``bases`` {seed: the IR model its control and models start
+        from}, ``it`` {f: view}, ``irft`` {seed: view}, ``variants`` {variant:
         {"score", "kl", "fsn" {seed: FlexiSteps}, "apm" {seed: APMHead}}}, ``labels``, ``label_predictions``."""
         ir = self.stage_backbone("ir", self.F)
         it = {f: ir if f == self.F else self.stage_backbone(f"it{f}", f)
@@ -607,7 +618,8 @@ class Protocol:
             apm = APMHead(ir.spec.latent_dim, self.cfg["horizons"]["labels"], hidden=self.cfg["apm"]["hidden"])
             self.stage_apm(f"apm_{score}", ir, apm.to(self.device), apm_labels[score])
             pretrained[score] = apm
-        irft = {seed: self.stage_irft(ir, seed) for seed in self.seeds}
+        bases = {seed: self.stage_base(seed, ir) for seed in self.seeds}
+        irft = {seed: self.stage_irft(bases[seed], seed) for seed in self.seeds}
         plan = [(main_score, True)] + [(s, kl) for s in self.cfg["ablation"]["scores"]
                                        for kl in self.cfg["ablation"]["kl"] if (s, kl) != (main_score, True)]
         trained: dict[tuple[str, int], FlexiSteps] = {}
@@ -621,7 +633,7 @@ class Protocol:
             entry = variants[variant] = {"score": score, "kl": kl, "fsn": {}, "apm": {}}
             for seed in self.variant_seeds(score, kl):
                 if (base, seed) not in trained:
-                    trained[base, seed] = self.stage_fsn(f"{base}_s{seed}", seed, ir, pretrained[score],
+                    trained[base, seed] = self.stage_fsn(f"{base}_s{seed}", seed, bases[seed], pretrained[score],
                                                          labels[score]["train"],
                                                          self.cfg["fsn"]["lambda_kl"] if kl else 0.0)
                 fsn = entry["fsn"][seed] = trained[base, seed]
@@ -630,7 +642,7 @@ class Protocol:
                     apm = copy.deepcopy(pretrained[score])
                     self.stage_apm(f"apm_{variant}_s{seed}", fsn.backbone, apm, apm_labels[score], seed=seed)
                 entry["apm"][seed] = apm
-        return {"ir": ir, "it": it, "irft": irft, "variants": variants, "labels": labels,
+        return {"ir": ir, "bases": bases, "it": it, "irft": irft, "variants": variants, "labels": labels,
                 "label_predictions": label_predictions}
 
     # ------------------------------------------------------------------ evaluation
@@ -656,7 +668,10 @@ class Protocol:
                 return fixed, (fsn.decode(batch, latent, call, chosen).prediction, chosen)
             return predict
 
-        rows = [Evaluated("IT", it_rows), Evaluated("IR", backbone(models["ir"])), self.cv_row(models["ir"], horizons)]
+        rows = [Evaluated("IT", it_rows)]
+        rows += [Evaluated(f"IR/s{seed}", backbone(view)) for seed, view in models["bases"].items()] \
+            if self.cfg.get("base_seeds") else [Evaluated("IR", backbone(models["ir"]))]
+        rows.append(self.cv_row(models["ir"], horizons))
         rows += [Evaluated(f"IR+ft/s{seed}", backbone(view)) for seed, view in models["irft"].items()]
         for variant, entry in models["variants"].items():
             rows += [Evaluated(f"FSN/{variant}/s{seed}", fsn_rows(fsn, entry["apm"][seed]))

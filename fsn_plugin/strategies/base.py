@@ -52,19 +52,22 @@ class Harness(Protocol):
     history_steps: int  # observed steps of a sample (the longest observation length)
 
     def orig(self) -> BackboneView:
-        """The backbone trained at F on full histories with its own loss (shared by every strategy)."""
+        """The backbone trained at F on full histories with its own loss (shared by every strategy; with
+        ``base_seeds`` the one trained under the seed being trained)."""
 
     def copy(self, view: BackboneView) -> BackboneView:
         """A trainable copy of ``view``'s backbone (the original is never changed)."""
 
     def finetune(self, name: str, seed: int, modules: list[nn.Module], step: Callable, *, repeat: int = 1,
                  module: nn.Module | None = None, after_backward: Callable[[dict], None] | None = None,
-                 prepare: Callable[[], None] | None = None, labels: list[Tensor] | None = None) -> None:
+                 prepare: Callable[[], None] | None = None, labels: list[Tensor] | None = None,
+                 updates: int = 1) -> None:
         """Train stage ``name`` (resumable) for up to ``compare.epochs`` x ``repeat`` epochs at ``fsn.lr`` (else
         ``train.lr``) in the data order of ``seed``, stopping by the convergence rule on the dev minFDE at F of
         the backbone ``modules[0]`` (its own prediction of full histories); ``step(item, forward)`` as
         :func:`fsn_plugin.protocol.training.fit` takes it, ``item = (batch on the device, labels or None,
-        sample indices)``."""
+        sample indices)``. With ``updates`` > 1 every batch is stepped that many times in a row, one
+        optimizer update each (LaKD's variants), and ``item`` gets a fourth entry: the update's index."""
 
     def truncate(self, view: BackboneView, batch: Any, steps: Tensor | int) -> Any:
         """``batch`` with each agent seen for its last ``steps`` ([N] or one int) history steps only."""
@@ -98,12 +101,14 @@ class Strategy:
         name: its registered name (a row of the comparison).
         section: the config section of its keys (None: it has none); ``defaults`` their values.
         shared_only: trains nothing of its own (``orig``): one model, no seeds.
+        base: it is the base every strategy starts from (``orig``): with ``base_seeds`` one per seed.
     """
 
     name = ""
     section: str | None = None
     defaults: dict = {}
     shared_only = False
+    base = False
 
     def check(self, harness: Harness) -> None:
         """Refuse a bad config section (a :class:`~fsn_plugin.config.ConfigError`) before anything trains."""

@@ -13,6 +13,7 @@ class Orig(Strategy):
 
     name = "orig"
     shared_only = True
+    base = True
 
     def train(self, harness: Harness, seed: int) -> Trained:
         return backbone_predictor(harness, harness.orig())

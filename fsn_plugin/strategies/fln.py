@@ -15,6 +15,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 from torch.nn.utils import parametrize
 
+from fsn_plugin.backbone import BackboneView
 from fsn_plugin.config import ConfigError
 from fsn_plugin.plugins import PluginError
 from fsn_plugin.strategies.base import Harness, Strategy, Trained, backbone_predictor
@@ -122,26 +123,35 @@ class FLN(Strategy):
         view = harness.copy(harness.orig())
         if options["adapt"]:
             specialise(view.model, view.manager.hook.fsn_length_specific(model=view.model), lengths)
+        harness.finetune(f"fln_s{seed}", seed, [view.model], fln_step(harness, view, options, lengths))
+        return fln_predictor(harness, view)
 
-        def step(item, forward):
-            batch = item[0]
-            terms, latents = [], {}
-            for length in reversed(lengths):  # the longest first: its latent is the calibration target
-                use_length(view.model, length)
-                loss, latent, _ = view.training_step(harness.truncate(view, batch, length), harness.F,
-                                                     forward=forward, reduce=harness.reduce)
-                terms.append(loss)
-                latents[length] = latent
-            use_length(view.model, lengths[-1])
-            target = latents[lengths[-1]].detach()
-            shorter = [n for n in lengths if n != lengths[-1]]
-            calib = sum(calibration(latents[n], target, options["divergence"], options["temperature"]).sum()
-                        for n in shorter) if shorter else target.sum() * 0.0
-            calib = harness.global_mean(calib, len(shorter) * len(target))  # over (shorter length, agent) pairs
-            reg = sum(t["reg"] for t in terms) / len(terms)
-            cls = sum(t["cls"] for t in terms) / len(terms)
-            return {"reg": reg, "cls": cls, "calibration": calib,
-                    "total": reg + cls + options["calibration_weight"] * calib}
 
-        harness.finetune(f"fln_s{seed}", seed, [view.model], step)
-        return backbone_predictor(harness, view, at_length=use_length)
+def fln_predictor(harness: Harness, view: BackboneView) -> Trained:
+    """FLN's prediction at an observation length: the sub-network of the closest trained length."""
+    return backbone_predictor(harness, view, at_length=use_length)
+
+
+def fln_step(harness: Harness, view: BackboneView, options: dict, lengths: list[int]):
+    """FLN's training step on ``view``: every sample at each of ``lengths`` (the longest first, through its
+    own sub-network), each shorter length's latent calibrated towards the longest's (detached)."""
+    def step(item, forward):
+        batch = item[0]
+        terms, latents = [], {}
+        for length in reversed(lengths):  # the longest first: its latent is the calibration target
+            use_length(view.model, length)
+            loss, latent, _ = view.training_step(harness.truncate(view, batch, length), harness.F,
+                                                 forward=forward, reduce=harness.reduce)
+            terms.append(loss)
+            latents[length] = latent
+        use_length(view.model, lengths[-1])
+        target = latents[lengths[-1]].detach()
+        shorter = [n for n in lengths if n != lengths[-1]]
+        calib = sum(calibration(latents[n], target, options["divergence"], options["temperature"]).sum()
+                    for n in shorter) if shorter else target.sum() * 0.0
+        calib = harness.global_mean(calib, len(shorter) * len(target))  # over (shorter length, agent) pairs
+        reg = sum(t["reg"] for t in terms) / len(terms)
+        cls = sum(t["cls"] for t in terms) / len(terms)
+        return {"reg": reg, "cls": cls, "calibration": calib,
+                "total": reg + cls + options["calibration_weight"] * calib}
+    return step

@@ -16,8 +16,11 @@ class RandomMasking(Strategy):
         check_min_length(harness, "rm", self.options(harness)["min_length"])
 
     def train(self, harness: Harness, seed: int) -> Trained:
-        low = self.options(harness)["min_length"]
         view = harness.copy(harness.orig())
-        step = backbone_step(harness, view, lambda batch, samples: harness.random_lengths(view, batch, low, samples))
-        harness.finetune(f"rm_s{seed}", seed, [view.model], step)
+        harness.finetune(f"rm_s{seed}", seed, [view.model], rm_step(harness, view, self.options(harness)["min_length"]))
         return backbone_predictor(harness, view)
+
+
+def rm_step(harness: Harness, view, low: int):
+    """The backbone's own training step on histories cut to a random length in ``low``..H per sample."""
+    return backbone_step(harness, view, lambda batch, samples: harness.random_lengths(view, batch, low, samples))
