@@ -26,6 +26,8 @@ def _put(columns: dict, strategy: str, seed: int, length: int, fde: np.ndarray) 
     columns[f"minFDE/{key}"] = fde
     columns[f"minADE/{key}"] = fde / 2
     columns[f"p_best/{key}"] = np.full(fde.shape, 0.5)
+    columns[f"topFDE/{key}"] = fde * 2  # the most probable mode: here twice the best one's error
+    columns[f"topADE/{key}"] = fde
 
 
 def _meta() -> dict:
@@ -159,7 +161,8 @@ def test_markdown_has_the_rows_columns_and_labels_the_paper(summary):
     for name in ("orig", "orig+ft", "same", "lakd"):
         assert f"| {name} |" in main
     assert main.index("| orig |") < main.index("| orig+ft |") < main.index("| same |") < main.index("| lakd |")
-    for column in ("10 steps, full history", "30 steps, full history", "30 steps, mean over lengths 2, 10, 20",
+    for column in ("10 steps, full history", "30 steps, full history",
+                   "30 steps, mean over lengths 2, 10, 20 (a subset of LaKD's 2..20)", "## K = 1",
                    "cost (epochs)", "L = 2", "L = 20", "Strategy − control", "Strategy − reference (orig)"):
         assert column in text
     assert "| lakd | 2 | 14 |" in main and "length-agnostic distillation" in main
@@ -168,6 +171,36 @@ def test_markdown_has_the_rows_columns_and_labels_the_paper(summary):
     paper = text.split(f"## Measured here and {PAPER_LABEL}")[1]
     assert PAPER_LABEL in paper and "0.6807 / 0.9864 / 0.0928" in paper
     assert "0.6807" not in main  # the paper's numbers stay out of the measured tables
+
+
+def test_k1_cells_read_each_agents_most_probable_mode(summary):
+    columns = _columns()
+    for L in ("2", "20"):
+        cell = summary["strategies"]["lakd"]["cells"][L]["30"]
+        per_seed = [(columns[f"topFDE/lakd/s{s}@L{L}"][FOCAL, 2]).mean() for s in (0, 1)]
+        assert cell["minFDE@1"][0] == pytest.approx(np.mean(per_seed))
+        missed = [(columns[f"topFDE/lakd/s{s}@L{L}"][FOCAL, 2] > 2.0).mean() for s in (0, 1)]
+        assert cell["MR@1"][0] == pytest.approx(np.mean(missed))
+    assert cell["minFDE@1"][0] > cell["minFDE"][0]
+
+
+def test_the_paper_rows_are_quoted_in_their_own_columns_and_every_length_is_named_lakds_protocol():
+    from fsn_plugin.protocol.harness import LAKD_REPORTED
+
+    meta = {**_meta(), "paper": LAKD_REPORTED}
+    text = comparison_markdown(summarize_matrix(_columns(), meta))
+    paper = text.split(f"## Measured here and {PAPER_LABEL}")[1]
+    assert "| rm (HiVT-RM) | - | 1.4189 / 3.0599 / 0.5104 / 0.7070 / 1.0447 / 0.1053 |" in paper
+    assert "LaKD's re-implementation of FLN" in paper and "minADE@1 / minFDE@1 / MR@1 / minADE" in paper
+    columns = {key: value for key, value in _columns().items()}
+    every = [2, *range(3, 20), 20]
+    for length in range(3, 20):
+        if length not in LENGTHS:
+            for strategy, seeds in (("orig", [0]), ("orig+ft", [0, 1]), ("same", [0, 1]), ("lakd", [0, 1])):
+                for seed in seeds:
+                    _put(columns, strategy, seed, length, _base(seed, length))
+    text = comparison_markdown(summarize_matrix(columns, {**_meta(), "lengths": every}))
+    assert "over the observation lengths 2..20 (every length: LaKD's protocol)" in text
 
 
 def test_csv_parses_and_holds_every_kind(summary):
@@ -221,3 +254,18 @@ def test_a_control_that_is_not_a_strategy_is_named():
     meta["full_length"] = 50
     with pytest.raises(ValueError, match="full_length 50"):
         summarize_matrix(_columns(), meta)
+
+
+def test_the_evaluation_keeps_the_most_probable_modes_errors_beside_the_best_modes():
+    import torch
+
+    from fsn_plugin.protocol.evaluate import Evaluated, evaluate
+    from fsn_plugin.types import Prediction, Target
+
+    future = torch.zeros(1, 2, 2)
+    traj = torch.tensor([[[[0.0, 1.0], [0.0, 1.0]], [[3.0, 0.0], [4.0, 0.0]]]])  # mode 0 closer, mode 1 likelier
+    pred = Prediction(traj, torch.tensor([[0.2, 0.8]]), torch.tensor([2]), scores="probs")
+    target = Target(future, torch.ones(1, 2, dtype=torch.bool), torch.ones(1, dtype=torch.bool), torch.zeros(1, dtype=torch.long))
+    columns = evaluate([Evaluated("m", lambda batch: ([(pred, [2])], None))], [(None, [0])], lambda b: target, [2])
+    assert columns["minFDE/m"].tolist() == [[1.0]] and columns["topFDE/m"].tolist() == [[4.0]]
+    assert columns["minADE/m"].tolist() == [[1.0]] and columns["topADE/m"].tolist() == [[3.5]]

@@ -15,14 +15,14 @@ from fsn_plugin.cli import main
 from fsn_plugin.config import ConfigError, load_config
 from tests.test_protocol import tiny_config
 
-STRATEGIES = ["orig", "rm", "fln", "lakd", "fsn", "fsn+lakd", "fsn+fln"]
+STRATEGIES = ["orig", "rm", "fln", "isolated", "lakd", "fsn", "fsn+lakd", "fsn+fln"]
 
 
 def comparison_config(data, out, strategies=STRATEGIES, **sections):
     path = tiny_config(data, out, name="compare", train={"epochs": 1}, apm={"epochs": 1})
     config = yaml.safe_load(path.read_text())
     config.update(strategies=strategies, seeds=[0], compare={"epochs": 1, "lengths": [2, 10]},
-                  fln={"lengths": [5, 20]}, **sections)
+                  fln={"lengths": [5, 20]}, isolated={"lengths": [5, 20]}, **sections)
     path.write_text(yaml.safe_dump(config))
     return path
 
@@ -52,6 +52,9 @@ def test_a_comparison_run_trains_every_strategy_and_its_control_and_fills_the_ma
             assert f"minFDE/{name}/s0@L{length}" in keys
     summary = json.loads((compared / "comparison.json").read_text())
     assert summary["strategies"]["lakd"]["control"] == "orig+ft3x" == summary["strategies"]["fsn+fln"]["control"]
+    # FLN's Isolated Training: one model per length, each fine-tuned on its own cut; control of 2 passes
+    assert summary["strategies"]["isolated"]["control"] == "orig+ft2x"
+    assert stages["isolated_s0_L5"]["status"] == stages["isolated_s0_L20"]["status"] == "done"
     assert summary["meta"]["order"][-4:] == ["orig+ft", "orig+ft2x", "orig+ft3x", "orig+ft4x"]  # added, fewest passes first
     assert summary["strategies"]["lakd"]["cost"] == 1 + 3 and summary["strategies"]["orig"]["cost"] == 1
     text = (compared / "comparison.md").read_text()
@@ -470,3 +473,24 @@ def test_reduce_mean_is_the_mean_over_ranks_whatever_their_counts():
     assert float(harness.reduce_mean(torch.tensor(2.0))) == pytest.approx(3.0)
     harness.reduce = None
     assert float(harness.reduce_mean(torch.tensor(2.0))) == 2.0
+
+
+def test_isolated_training_predicts_each_length_with_the_closest_lengths_own_model(example_model, example_batch):
+    import copy
+
+    from fsn_plugin.backbone import BackboneView
+    from fsn_plugin.strategies.fln import isolated_predictor
+
+    views = {}
+    for length, shift in ((5, 0.0), (20, 1.0)):
+        model = copy.deepcopy(example_model).eval()
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(shift * 0.01)
+        views[length] = BackboneView(model, "example")
+    harness = OneProcessHarness()
+    predict = isolated_predictor(harness, views).predict
+    with torch.no_grad():
+        for length, expected in ((3, 5), (6, 5), (13, 20), (20, 20)):
+            own = views[expected].backbone_prediction(harness.truncate(views[expected], example_batch, length)).traj
+            assert torch.equal(predict(example_batch, length)[0][0].traj, own), length

@@ -43,7 +43,8 @@ from fsn_plugin.io import atomic_write_json, atomic_write_text
 from fsn_plugin.protocol.report import _cell, _interval as _interval_text, _pm, gate_headline, gate_markdown
 from fsn_plugin.protocol.summary import _interval, focal_mean, mean_std
 
-CELL_KEYS = ("minADE", "minFDE", "MR")  # the order LaKD's tables give
+CELL_KEYS = ("minADE", "minFDE", "MR")  # the order LaKD's tables give (K = 6: the best of the modes)
+TOP_CELL_KEYS = ("minADE@1", "minFDE@1", "MR@1")  # K = 1: the most probable mode
 DIFF_KEYS = ("minFDE", "minADE")
 PAPER_LABEL = "reported by LaKD (full Argoverse 1)"
 
@@ -117,17 +118,24 @@ def _per_seed(columns: dict[str, np.ndarray], strategy: str, seeds: list[int], l
               threshold: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per-seed focal means ({key: [S, H]}) and the count of focal agents that count per horizon [H] (seed 0)."""
     focal = np.asarray(columns["focal"], dtype=bool)
-    fde, ade = _stack(columns, "minFDE", strategy, seeds, length), _stack(columns, "minADE", strategy, seeds, length)
-    missed = np.where(np.isfinite(fde), (fde > threshold).astype(np.float64), np.nan)
-    values = {"minADE": focal_mean(ade, focal), "minFDE": focal_mean(fde, focal), "MR": focal_mean(missed, focal)}
-    return values, np.isfinite(fde[0][focal]).sum(0)
+    values = {}
+    sources = [("", "minFDE", "minADE"), ("@1", "topFDE", "topADE")]
+    if f"topFDE/{model_key(strategy, seeds[0], length)}" not in columns:  # a matrix written before K = 1
+        sources = sources[:1]
+    for suffix, fde_key, ade_key in sources:
+        fde, ade = _stack(columns, fde_key, strategy, seeds, length), _stack(columns, ade_key, strategy, seeds, length)
+        missed = np.where(np.isfinite(fde), (fde > threshold).astype(np.float64), np.nan)
+        values |= {f"minADE{suffix}": focal_mean(ade, focal), f"minFDE{suffix}": focal_mean(fde, focal),
+                   f"MR{suffix}": focal_mean(missed, focal)}
+    count = np.isfinite(_stack(columns, "minFDE", strategy, seeds[:1], length)[0][focal]).sum(0)
+    return values, count
 
 
 def _cell_of(per_seed: dict[str, np.ndarray], i: int, count: int, seeds: int) -> dict:
     cell: dict = {"count": int(count), "seeds": seeds}
-    for key in CELL_KEYS:
-        values = per_seed[key][:, i]
-        cell[key] = list(mean_std(values)) if count and np.isfinite(values).all() else None
+    for key in CELL_KEYS + TOP_CELL_KEYS:
+        values = per_seed[key][:, i] if key in per_seed else None
+        cell[key] = list(mean_std(values)) if values is not None and count and np.isfinite(values).all() else None
     return cell
 
 
@@ -174,7 +182,8 @@ def summarize_matrix(columns: dict[str, np.ndarray], meta: dict) -> dict:
             sample-passes / train size, i.e. epochs), "description"}}, ``order`` (table order), ``reference``
             (a strategy name), ``lengths`` (observation lengths, steps), ``full_length`` (one of them),
             ``future``, ``table_horizons`` (steps), ``miss_threshold_m`` (m), optional ``paper`` {"source",
-            "rows": {name: [minADE, minFDE, MR]}, optional "columns"}.
+            "rows": {name: [value per column]}, optional "columns" (default minADE, minFDE, MR; the K = 1
+            keys minADE@1, minFDE@1, MR@1 too), optional "labels" {name: the row's label}}.
 
     Returns:
         ``{"meta": {...}, "strategies": {name: {"seeds", "control", "cost", "description",
@@ -200,6 +209,7 @@ def summarize_matrix(columns: dict[str, np.ndarray], meta: dict) -> dict:
         "miss_threshold_m": threshold, "focal_agents": int(np.asarray(columns["focal"], dtype=bool).sum()),
         "paper": None if not paper else {
             "source": paper.get("source", ""), "columns": list(paper.get("columns") or CELL_KEYS),
+            "labels": dict(paper.get("labels") or {}),
             "rows": {name: [float(v) for v in row] for name, row in paper.get("rows", {}).items()}}},
         "strategies": {}}
     for name in order:
@@ -212,7 +222,8 @@ def summarize_matrix(columns: dict[str, np.ndarray], meta: dict) -> dict:
         for L, (per_seed, counts) in per_length.items():
             entry["cells"][str(L)] = {str(h): _cell_of(per_seed, i, counts[i], len(seeds))
                                       for i, h in enumerate(horizons)}
-        averaged = {key: np.mean([per_length[L][0][key] for L in lengths], axis=0) for key in CELL_KEYS}  # [S, H]
+        averaged = {key: np.mean([per_length[L][0][key] for L in lengths], axis=0)  # [S, H]
+                    for key in per_length[lengths[0]][0]}
         for i, h in enumerate(horizons):
             count = min(int(per_length[L][1][i]) for L in lengths)
             entry["averaged"][str(h)] = _cell_of(averaged, i, count, len(seeds)) | {"lengths": lengths}
@@ -240,7 +251,11 @@ def _diff_text(interval: dict | None) -> str:
 
 
 def _lengths_text(meta: dict) -> str:
-    return ", ".join(map(str, meta["lengths"]))
+    """The evaluated observation lengths, and whether they are LaKD's protocol (every length 2..H)."""
+    lengths, full = meta["lengths"], meta["full_length"]
+    if lengths == list(range(2, full + 1)):
+        return f"2..{full} (every length: LaKD's protocol)"
+    return ", ".join(map(str, lengths)) + f" (a subset of LaKD's 2..{full})"
 
 
 def _main_table(summary: dict) -> str:
@@ -288,18 +303,33 @@ def _per_length_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def _top_table(summary: dict) -> str:
+    """K = 1 (each agent's most probable mode) at ``future``: full history and the mean over lengths."""
+    meta = summary["meta"]
+    full, future = str(meta["full_length"]), str(meta["future"])
+    lines = [f"| Strategy | seeds | {future} steps, full history | {future} steps, mean over lengths |", "|---" * 4 + "|"]
+    for name, entry in summary["strategies"].items():
+        if entry["cells"][full][future].get("minFDE@1") is None:
+            continue
+        lines.append(f"| {name} | {len(entry['seeds'])} | {_cell(entry['cells'][full][future], TOP_CELL_KEYS)} | "
+                     f"{_cell(entry['averaged'][future], TOP_CELL_KEYS)} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 def _paper_table(summary: dict) -> str:
-    """Our averaged-over-lengths cells at ``future`` beside the rows LaKD reports (separate columns)."""
+    """Our averaged-over-lengths cells at ``future`` beside the rows LaKD reports, in the paper's columns."""
     meta, paper = summary["meta"], summary["meta"]["paper"]
     if not paper or not paper["rows"]:
         return ""
     future, names = str(meta["future"]), paper["columns"]
     ours = summary["strategies"]
-    lines = [f"| Strategy | measured here: {' / '.join(CELL_KEYS)}, {future} steps, mean over lengths "
+    lines = [f"| Strategy | measured here: {' / '.join(names)}, {future} steps, mean over lengths "
              f"{_lengths_text(meta)} | {PAPER_LABEL}: {' / '.join(names)} |", "|---|---|---|"]
     for name in [n for n in ours if n in paper["rows"]] + [n for n in paper["rows"] if n not in ours]:
-        measured = _cell(ours[name]["averaged"][future], CELL_KEYS) if name in ours else "-"
-        lines.append(f"| {name} | {measured} | " + " / ".join(f"{v:.4f}" for v in paper["rows"][name]) + " |")
+        cell = ours[name]["averaged"][future] if name in ours else None
+        measured = " / ".join(_pm(cell.get(key)) for key in names) if cell and cell["count"] else "-"
+        label = paper.get("labels", {}).get(name, name)
+        lines.append(f"| {label} | {measured} | " + " / ".join(f"{v:.4f}" for v in paper["rows"][name]) + " |")
     return "\n".join(lines)
 
 
@@ -313,9 +343,9 @@ def comparison_markdown(summary: dict) -> str:
     parts = [
         "# Observation length x horizon comparison", "",
         f"Cells minADE / minFDE (m) / MR (minFDE > {meta['miss_threshold_m']:g} m) of the {meta['focal_agents']} "
-        f"focal agents, mean ± std over seeds where a strategy has several; full history = "
-        f"{meta['full_length']} observed steps; \"mean over lengths\" = the mean of the per-length metric over "
-        f"the observation lengths {lengths} (LaKD's protocol); cost = training sample-passes / train size "
+        f"focal agents (K = 6: the best of the modes), mean ± std over seeds where a strategy has several; full "
+        f"history = {meta['full_length']} observed steps; \"mean over lengths\" = the mean of the per-length "
+        f"metric over the observation lengths {lengths}; cost = training sample-passes / train size "
         "(epochs).", "", _main_table(summary), ""]
     notes = {name: e["description"] for name, e in summary["strategies"].items() if e["description"]}
     if notes:
@@ -328,6 +358,10 @@ def comparison_markdown(summary: dict) -> str:
         table = _differences_table(summary, which)
         if table:
             parts += [table, ""]
+    top = _top_table(summary)
+    if top:
+        parts += ["## K = 1: each agent's most probable mode", "",
+                  "minADE@1 / minFDE@1 (m) / MR@1 of the mode each model ranks first.", "", top, ""]
     parts += [f"## minFDE (m) at {meta['future']} steps per observation length (steps)", "",
               _per_length_table(summary), ""]
     paper = _paper_table(summary)

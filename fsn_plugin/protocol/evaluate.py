@@ -22,6 +22,7 @@ from fsn_plugin.metrics import JOINT_KEYS, agent_errors, scene_errors
 from fsn_plugin.types import Prediction, Target
 
 ERROR_KEYS = ("minFDE", "minADE", "p_best")
+TOP_KEYS = ("topFDE", "topADE")  # the errors of each agent's most probable mode (K = 1)
 
 
 @dataclass
@@ -85,20 +86,24 @@ def evaluate(models: list[Evaluated], batches: Iterable[tuple[Any, list[int]]], 
         for score, per_sample in (labels or {}).items():
             keep(f"label/{score}", torch.cat([per_sample[i] for i in index]))
         for model in models:
-            table = {key: torch.full((len(gt), len(horizons)), float("nan"), dtype=torch.float64) for key in ERROR_KEYS}
+            table = {key: torch.full((len(gt), len(horizons)), float("nan"), dtype=torch.float64)
+                     for key in ERROR_KEYS + TOP_KEYS}
             scenes = {key: torch.full((len(index), len(horizons)), float("nan"), dtype=torch.float64)
                       for key in JOINT_KEYS} if joint else {}
             fixed, adaptive = model.predict(batch)
             for pred, served in fixed:
                 errors = agent_errors(_padded(pred.traj, steps), gt, served, valid, pred.probs)
-                for key in ERROR_KEYS:
+                top = pred.traj[torch.arange(len(pred.traj), device=pred.traj.device), pred.probs.argmax(1)][:, None]
+                top = agent_errors(_padded(top, steps), gt, served, valid)
+                errors |= {"topFDE": top["minFDE"], "topADE": top["minADE"]}
+                for key in ERROR_KEYS + TOP_KEYS:
                     table[key][:, [column[h] for h in served]] = errors[key].cpu()
                 if joint:
                     per_scene = scene_errors(_padded(pred.traj, steps), gt, target.scene, served, valid,
                                              target.eval_mask, target.heading, target.size, num_scenes=len(index))
                     for key in JOINT_KEYS:
                         scenes[key][:, [column[h] for h in served]] = per_scene[key].cpu()
-            for key in ERROR_KEYS:
+            for key in ERROR_KEYS + TOP_KEYS:
                 keep(f"{key}/{model.key}", table[key])
             for key, values in scenes.items():
                 keep(f"scene/{key}/{model.key}", values)
@@ -122,8 +127,8 @@ def write_columns(path: Path, columns: dict[str, np.ndarray]) -> None:
 
     ``sample``, ``agent`` (its row within the sample), ``focal`` (scored by the metrics), ``full_future``
     (ground truth valid at every future step), ``label/<score>`` (its horizon label, -1 for none),
-    ``<key>/<model>`` [agents, H] for key in minFDE, minADE (m) and p_best (the best mode's probability),
-    NaN where the agent does not count; ``chosen/<model>``, ``adaptive_<key>/<model>`` for the adaptive mode;
+    ``<key>/<model>`` [agents, H] for key in minFDE, minADE (m), p_best (the best mode's probability) and
+    topFDE, topADE (m: the most probable mode's errors, K = 1), NaN where the agent does not count; ``chosen/<model>``, ``adaptive_<key>/<model>`` for the adaptive mode;
     and ``horizons`` [H]. A joint evaluation adds per-scene columns (one row per sample of the split, in split
     order): ``scene/sample`` and ``scene/<key>/<model>`` [scenes, H] for key in minJointADE, minJointFDE (m),
     minJointMR, consistent_minJointMR and CCR (:func:`fsn_plugin.metrics.scene_errors`; NaN where undefined).

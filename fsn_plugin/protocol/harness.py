@@ -32,12 +32,17 @@ from fsn_plugin.protocol.training import stage_seed
 from fsn_plugin.strategies.base import Strategy, Trained
 from fsn_plugin.strategies.baselines import Finetuned, control_name
 
-# what LaKD reports (Li et al., NeurIPS 2024, Table 1: HiVT on the full Argoverse 1, K = 6, minADE / minFDE /
-# MR averaged over observation lengths 2..20); method.md, "FLN and LaKD"
-LAKD_REPORTED = {"source": "LaKD (Li et al., NeurIPS 2024), HiVT, full Argoverse 1, K = 6, averaged over "
+# what LaKD reports (Li et al., NeurIPS 2024, Table 1: HiVT on the full Argoverse 1, minADE / minFDE / MR at
+# K = 1 and K = 6, each averaged over the observation lengths 2..H); method.md, "FLN and LaKD"
+LAKD_REPORTED = {"source": "LaKD (Li et al., NeurIPS 2024), Table 1, HiVT, full Argoverse 1, averaged over "
                            "observation lengths 2..20",
-                 "rows": {"orig": [0.7255, 1.0740, 0.1124], "fln": [0.7026, 1.0325, 0.1033],
-                          "lakd": [0.6807, 0.9864, 0.0928]}}
+                 "columns": ["minADE@1", "minFDE@1", "MR@1", "minADE", "minFDE", "MR"],
+                 "labels": {"orig": "orig (HiVT-Orig)", "rm": "rm (HiVT-RM)",
+                            "fln": "fln (HiVT-FLN, LaKD's re-implementation of FLN)", "lakd": "lakd (HiVT-LaKD)"},
+                 "rows": {"orig": [1.4733, 3.1834, 0.5267, 0.7255, 1.0740, 0.1124],
+                          "rm": [1.4189, 3.0599, 0.5104, 0.7070, 1.0447, 0.1053],
+                          "fln": [1.4011, 3.0288, 0.5051, 0.7026, 1.0325, 0.1033],
+                          "lakd": [1.3317, 2.8799, 0.4901, 0.6807, 0.9864, 0.0928]}}
 
 
 def resolve(name: str) -> Strategy:

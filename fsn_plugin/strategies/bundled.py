@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fsn_plugin.hookspecs import hookimpl
 from fsn_plugin.strategies.baselines import IT, Finetuned, Orig
-from fsn_plugin.strategies.fln import FLN
+from fsn_plugin.strategies.fln import FLN, IsolatedLengths
 from fsn_plugin.strategies.fsn import FSN, Composed
 from fsn_plugin.strategies.lakd import LaKD
 from fsn_plugin.strategies.rm import RandomMasking
@@ -12,7 +12,7 @@ from fsn_plugin.strategies.rm import RandomMasking
 
 @hookimpl
 def fsn_register_strategies(register):
-    for strategy in (Orig, IT, FSN, RandomMasking, FLN, LaKD):
+    for strategy in (Orig, IT, FSN, RandomMasking, FLN, IsolatedLengths, LaKD):
         register(strategy.name, strategy)
     register("orig+ft", Finetuned)
     register("fsn+lakd", lambda: Composed("lakd"))

@@ -18,7 +18,7 @@ from torch.nn.utils import parametrize
 from fsn_plugin.backbone import BackboneView
 from fsn_plugin.config import ConfigError
 from fsn_plugin.plugins import PluginError
-from fsn_plugin.strategies.base import Harness, Strategy, Trained, backbone_predictor
+from fsn_plugin.strategies.base import Harness, Strategy, Trained, backbone_predictor, backbone_step
 from fsn_plugin.strategies.lakd import latent_kl
 
 
@@ -155,3 +155,47 @@ def fln_step(harness: Harness, view: BackboneView, options: dict, lengths: list[
         return {"reg": reg, "cls": cls, "calibration": calib,
                 "total": reg + cls + options["calibration_weight"] * calib}
     return step
+
+
+class IsolatedLengths(Strategy):
+    """FLN's Isolated Training baseline: one copy of `orig` per length of `isolated.lengths`, each fine-tuned on
+    histories cut to that length; each observation length predicted by the model of the closest trained length."""
+
+    name = "isolated"
+    section = "isolated"
+    defaults = {"lengths": []}
+
+    def lengths(self, harness: Harness) -> list[int]:
+        """``isolated.lengths``; empty (the default): FLN's default lengths (3, 0.4 H and H steps)."""
+        H = harness.history_steps
+        return sorted(set(self.options(harness)["lengths"] or [3, round(0.4 * H), H]))
+
+    def passes(self, harness: Harness) -> int:
+        return len(self.lengths(harness))  # one model per length, one pass per epoch each
+
+    def check(self, harness: Harness) -> None:
+        lengths = self.options(harness)["lengths"]
+        if (not isinstance(lengths, list)
+                or any(isinstance(n, bool) or not isinstance(n, int) or not 2 <= n <= harness.history_steps
+                       for n in lengths)):
+            raise ConfigError(f"config: 'isolated.lengths' must be a list of observation lengths in "
+                              f"2..{harness.history_steps}, got {lengths!r}")
+
+    def train(self, harness: Harness, seed: int) -> Trained:
+        lengths = self.lengths(harness)
+        views = {}
+        for length in lengths:
+            view = views[length] = harness.copy(harness.orig())
+            harness.finetune(f"isolated_s{seed}_L{length}", seed, [view.model],
+                             backbone_step(harness, view, lambda batch, samples, cut=length: cut))
+        return isolated_predictor(harness, views)
+
+
+def isolated_predictor(harness: Harness, views: dict[int, BackboneView]) -> Trained:
+    """Each observation length predicted by the model trained at the closest length (the longer on a tie)."""
+    horizons, trained = harness.cfg["horizons"]["table"], sorted(views)
+
+    def predict(batch, length):
+        view = views[closest(trained, length)]
+        return [(view.backbone_prediction(harness.truncate(view, batch, length)), horizons)]
+    return Trained(predict, views[trained[-1]])
