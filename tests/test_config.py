@@ -138,7 +138,7 @@ def test_stage_keys_cover_what_determines_each_stage():
     assert "data.radius_m" in data and "train.lr" not in data and "data.workers" not in data
     assert set(data) < set(ir) and ir == it and "train.lr" in ir and "fsn.lambda_kl" not in ir
     assert "train.num_workers" not in ir and "seed" in ir and "model" in ir
-    sections = ("rm.", "fln.", "lakd.", "strategies", "compare.lengths", "compare.reference")
+    sections = ("rm.", "fln.", "isolated.", "lakd.", "strategies", "compare.lengths", "compare.reference")
     assert set(fsn) == {k for k in leaves(config) if not k.startswith(sections)} - set(PRESENTATION)
 
 
