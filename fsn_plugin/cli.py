@@ -63,7 +63,7 @@ def cmd_eval(args) -> None:
     protocol = Protocol.finished(args.run_dir, quiet=args.quiet, device=args.device)
     name = args.name or (args.data.parent.name if args.data.name == "data" else args.data.name)
     out_dir = protocol.evaluate_split(args.data, args.map_dir, args.format or protocol.cfg["data"]["format"], name,
-                                      test=args.test)
+                                      test=args.test, lenient=args.lenient)
     if args.test:
         print(f"predictions: {out_dir / 'predictions.npz'}")
         return
@@ -180,6 +180,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--device", help="None: the run's")
     p.add_argument("--test", action="store_true",
                    help="a split without futures: write predictions (predictions.npz) instead of metrics")
+    p.add_argument("--lenient", action="store_true",
+                   help="skip and count bad records of the split instead of stopping (default: the run's data.lenient)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_eval)
 

@@ -166,9 +166,15 @@ def test_a_bad_pedestrian_file_is_a_one_line_error_naming_it_or_skipped_and_coun
     assert str(caught.value) == f"{pedestrians}: {reason}: {where}"  # one line: the file, the row, what is wrong
     assert [e.reason for e in reader.read(vehicles, lenient=True).skipped] == [reason]
     shutil.copy(vehicles, vehicles.with_name("vehicle_tracks_001.csv"))  # a good recording beside it
+    logged = []
     summary = prepare(reader, reader.files(vehicles.parents[1]), tmp_path / "cache", lenient=True, progress=False,
-                      log=lambda m: None)
+                      log=logged.append)
     assert summary.kept == 3 and dict(summary.skipped) == {reason: 1}
+    # the skipped record names its file: in the log, the summary and the cache's index
+    assert summary.by_file == [[str(pedestrians), reason, 1, where]]
+    assert f"  skipped 1 record of {pedestrians}: {reason} (first: {where})" in logged
+    index = json.loads((tmp_path / "cache" / "index.json").read_text())
+    assert index["summary"]["skipped_by_file"] == summary.by_file
 
 
 def test_a_pedestrian_file_without_its_vehicle_file(recordings, tmp_path, capsys):
@@ -280,3 +286,24 @@ def test_fsn_eval_on_recordings_as_the_dataset_ships_them(finished_interaction_r
     assert any(PEDESTRIAN_TYPE in s.object_types for s in scenes)
     for scene, start in zip(scenes, kept):
         assert_scene_holds_rows(scene, rows, start)
+
+
+def test_fsn_eval_reads_a_damaged_split_leniently_or_stops_leaving_nothing(finished_interaction_run, tmp_path, capsys):
+    run, data = finished_interaction_run
+    split = tmp_path / "split"
+    shutil.copytree(data / "val", split)
+    cases = sorted(split.glob("*.csv"))
+    text = cases[0].read_text()
+    lines = text.splitlines()
+    cases[0].write_text("\n".join(lines[:3] + [lines[3] + lines[4]] + lines[5:]) + "\n")  # two rows glued
+    command = ["eval", str(run), "--data", str(split), "--map-dir", str(data / "maps"), "--format", "interaction",
+               "--name", "damaged", "--quiet"]
+    capsys.readouterr()
+    assert main(command) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"fsn: error: {cases[0]}: bad row: line 4: 23 fields, header has 12", err
+    assert not (run / "eval-damaged").exists()  # nothing left behind
+    assert main(command + ["--lenient"]) == 0
+    index = json.loads((run / "eval-damaged" / "cache" / "index.json").read_text())
+    assert [entry[:3] for entry in index["summary"]["skipped_by_file"]] == [[str(cases[0]), "bad line", 1]]
+    assert (run / "eval-damaged" / "results.json").is_file()

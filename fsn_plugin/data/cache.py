@@ -86,12 +86,14 @@ class Summary:
     cached: int = 0
     skipped: Counter = field(default_factory=Counter)
     notes: Counter = field(default_factory=Counter)
+    by_file: list = field(default_factory=list)  # [file, reason, records, the first record's detail]
 
     def add(self, counts: dict) -> None:
         self.read += counts["read"]
         self.kept += counts["kept"]
         self.skipped.update(counts["skipped"])
         self.notes.update(counts["notes"])
+        self.by_file += counts.get("by_file", [])  # a pack cached by an older version has none
 
     def line(self) -> str:
         reasons = ", ".join(f"{reason}: {n}" for reason, n in sorted(self.skipped.items())) or "none"
@@ -130,6 +132,7 @@ def write_pack(scenes: list[Scene], folder: Path, counts: dict) -> None:
 def _pack_job(job: tuple) -> dict:
     reader, paths, folder, lenient = job
     scenes, counts = [], {"read": 0, "kept": 0, "skipped": Counter(), "notes": Counter(), "lenient": lenient}
+    counts["by_file"] = []
     for path in paths:
         result = reader.read(path, lenient=lenient)
         scenes.extend(result.scenes)
@@ -137,6 +140,11 @@ def _pack_job(job: tuple) -> dict:
         counts["kept"] += len(result.scenes)
         counts["skipped"].update(error.reason for error in result.skipped)
         counts["notes"].update(result.notes)
+        first: dict[tuple[str, str], list] = {}
+        for error in result.skipped:
+            entry = first.setdefault((error.path, error.reason), [error.path, error.reason, 0, error.detail])
+            entry[2] += 1
+        counts["by_file"] += list(first.values())
     write_pack(scenes, folder, counts)
     return counts
 
@@ -244,6 +252,9 @@ def prepare(reader: Any, files: list[Path], cache_dir: str | Path, *, workers: i
     finally:
         _unlock(cache_dir, lock)
     log(f"{cache_dir}: {summary.line()}")
+    for file, reason, records, detail in summary.by_file:
+        if reason != "no agent to predict":  # the windows a recording has no one to score in are not bad input
+            log(f"  skipped {records} record{'s' * (records != 1)} of {file}: {reason} (first: {detail})")
     return summary
 
 
@@ -279,7 +290,8 @@ def _prepare_locked(reader, files, cache_dir, workers, lenient, progress, pack_f
     packs = [{"name": name, "scenes": json.loads((cache_dir / name / "counts.json").read_text())["scenes"]}
              for name in names]
     atomic_write_json(cache_dir / INDEX, {"packs": packs, "summary": {
-        "read": summary.read, "kept": summary.kept, "skipped": dict(summary.skipped), "notes": dict(summary.notes)}})
+        "read": summary.read, "kept": summary.kept, "skipped": dict(summary.skipped), "notes": dict(summary.notes),
+        "skipped_by_file": summary.by_file}})
     for old in cache_dir.iterdir():  # packs of other inputs or options
         if old.is_dir() and _PACK_NAME.fullmatch(old.name) and old.name not in names:
             shutil.rmtree(old)

@@ -29,6 +29,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -824,16 +825,20 @@ class Protocol:
             return None
         return self._report(models, self.run_dir, "val", self.cfg["name"], self.manifest)
 
-    def evaluate_split(self, data: Path, map_dir: Path, data_format: str, name: str, test: bool = False) -> Path:
+    def evaluate_split(self, data: Path, map_dir: Path, data_format: str, name: str, test: bool = False,
+                       lenient: bool = False) -> Path:
         """``fsn eval``: every model of this finished run on another split, into ``<run>/eval-<name>/``.
 
         With ``test`` (a split without futures) no metric can be computed: it writes every FSN model's
-        adaptive predictions in the city frame instead (:meth:`_write_predictions`).
+        adaptive predictions in the city frame instead (:meth:`_write_predictions`). ``lenient`` (or the
+        run's ``data.lenient``) skips and counts the split's bad records; a split that cannot be read
+        leaves no ``eval-<name>`` folder behind where there was none.
         """
         with default_dtype(self.dtype):
-            return self._evaluate_split(data, map_dir, data_format, name, test)
+            return self._evaluate_split(data, map_dir, data_format, name, test, lenient or self.cfg["data"]["lenient"])
 
-    def _evaluate_split(self, data: Path, map_dir: Path, data_format: str, name: str, test: bool) -> Path:
+    def _evaluate_split(self, data: Path, map_dir: Path, data_format: str, name: str, test: bool,
+                        lenient: bool) -> Path:
         unfinished = [stage for stage, entry in self.manifest.data["stages"].items() if entry.get("status") != "done"]
         if unfinished or not self.manifest.done("eval"):
             raise ConfigError(f"{self.run_dir}: the run is not finished (stage {(unfinished or ['eval'])[0]}); "
@@ -844,8 +849,14 @@ class Protocol:
         out_dir = self.run_dir / f"eval-{name}"
         options = {"with_future": False} if test and data_format == "argoverse1" else {}
         reader = make_reader(data_format, map_dir=str(map_dir), radius_m=self.cfg["data"]["radius_m"], **options)
-        summary = prepare(reader, reader.files(str(data)), out_dir / "cache", workers=self.cfg["data"]["workers"],
-                          lenient=self.cfg["data"]["lenient"], progress=not self.quiet, log=self.log)
+        existed = out_dir.exists()
+        try:
+            summary = prepare(reader, reader.files(str(data)), out_dir / "cache", workers=self.cfg["data"]["workers"],
+                              lenient=lenient, progress=not self.quiet, log=self.log)
+        except BaseException:
+            if not existed:  # this call made it: nothing in it was there before
+                shutil.rmtree(out_dir, ignore_errors=True)
+            raise
         self.log(f"{name}: read {summary.read}, kept {summary.kept}, skipped {dict(summary.skipped)}")
         samples = self._samples(SceneCache(out_dir / "cache"))
         models = self.build()
