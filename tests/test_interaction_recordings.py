@@ -307,3 +307,35 @@ def test_fsn_eval_reads_a_damaged_split_leniently_or_stops_leaving_nothing(finis
     index = json.loads((run / "eval-damaged" / "cache" / "index.json").read_text())
     assert [entry[:3] for entry in index["summary"]["skipped_by_file"]] == [[str(cases[0]), "bad line", 1]]
     assert (run / "eval-damaged" / "results.json").is_file()
+
+
+def test_fsn_eval_test_predictions_of_scenes_with_several_scored_agents_are_in_the_city_frame(finished_interaction_run):
+    """INTERACTION scenes score several agents: the city frame is recovered for every scene, and it carries
+    each scored track's observed positions onto one scored row's history in the adapter's frame (1 mm)."""
+    import torch
+
+    from fsn_plugin.backbone import BackboneView
+    from fsn_plugin.plugins import AdapterManager
+    from fsn_plugin.protocol.runner import Protocol
+
+    run, data = finished_interaction_run
+    assert main(["eval", str(run), "--data", str(data / "val"), "--map-dir", str(data / "maps"), "--format",
+                 "interaction", "--name", "testsplit", "--test", "--quiet"]) == 0
+    predictions = np.load(run / "eval-testsplit" / "predictions.npz")
+    assert (np.bincount(predictions["sample"][predictions["focal"]]) > 1).any() and predictions["frame_known"].all()
+    assert np.isfinite(predictions["traj/FSN/frechet_kl/s0"][predictions["focal"], :, 0]).all()
+    manager = AdapterManager("example")
+    options = {**manager.hook.fsn_model_options(), "history_steps": 10, "future_steps": 30}
+    view = BackboneView(manager.hook.fsn_build_model(options=options, horizon=30), manager)
+    scenes = SceneCache(run / "eval-testsplit" / "cache")
+    for i in range(len(scenes)):
+        scene = scenes[i]
+        target = view.targets(manager.hook.fsn_collate(samples=[manager.hook.fsn_transform(scene=scene, options=options)]))
+        rows = torch.arange(len(target.scene))
+        frame = Protocol._scene_frame(scene, target, rows)
+        history = target.history[target.eval_mask].double().numpy()  # [scored rows, H, 2]
+        valid = target.history_valid[target.eval_mask].numpy()
+        observed = scene.positions[scene.scored, : scene.num_observed][:, -history.shape[1]:]  # [tracks, H, 2]
+        for track in frame.to_frame(observed):
+            gaps = [np.abs(track[v] - h[v]).max() if v.any() else np.inf for h, v in zip(history, valid)]
+            assert min(gaps) < 1e-3, (i, min(gaps))

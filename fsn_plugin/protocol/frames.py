@@ -2,7 +2,8 @@
 
 An adapter predicts in a frame of its own per scene (HiVT: centred on and rotated to an agent). The
 toolkit recovers it from the data: the least-squares rotation and translation (Kabsch) that carry the
-scene's observed positions of the focal agent onto the target's history of the same agent. It serves
+scene's observed positions of a scored agent (and the last positions of the others) onto the target's
+histories of the same agents (`Protocol._scene_frame` picks the agents). It serves
 the scene figures (lanes drawn in the prediction frame) and the city-frame predictions of ``fsn eval``.
 """
 from __future__ import annotations
@@ -11,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MIN_SPREAD_M = 0.5  # below this the focal agent barely moved and its track cannot fix a rotation
+MIN_SPREAD_M = 0.5  # below this the points barely spread and cannot fix a rotation
 
 
 @dataclass(frozen=True)

@@ -728,23 +728,38 @@ class Protocol:
         return collect
 
     @staticmethod
-    def _scene_frame(scene, target, rows: torch.Tensor) -> RigidFrame | None:
-        """The map from ``scene``'s city frame to the prediction frame of its batch ``rows``: fitted on the focal
-        agent's history and on the other agents' last observed positions, each matched to a scene track by
-        its distance to the focal agent (None: no history in the targets, not one focal agent, or points
-        that span too little to fix a rotation)."""
-        focal = torch.nonzero(target.eval_mask[rows]).squeeze(1)
-        if target.history is None or len(focal) != 1 or int(scene.focal.sum()) != 1:
+    def _scene_frame(scene, target, rows: torch.Tensor, tol_m: float = 0.05) -> RigidFrame | None:
+        """The map from ``scene``'s city frame to the prediction frame of its batch ``rows``.
+
+        Anchored on the scored row (``Target.eval_mask``) whose history spans most, it is fitted, for each
+        scored track of the scene (``Scene.scored``, else ``Scene.focal``) as the anchor's counterpart, on the
+        anchor's history and on the other agents' last observed positions, each matched to a scene track by
+        its distance to the anchor; the fit that carries these points within ``tol_m`` (m) of each other, and
+        closest, wins. None: no history in the targets, no scored row, or no fit that close (points that span
+        too little to fix a rotation)."""
+        scored = torch.nonzero(target.eval_mask[rows]).squeeze(1).tolist()
+        if target.history is None or not scored:
             return None
         history = target.history[rows].cpu().double().numpy()  # [n, H, 2]
         history[~target.history_valid[rows].cpu().numpy()] = float("nan")
-        now, f = scene.num_observed - 1, int(scene.focal.argmax())
+        now = scene.num_observed - 1
         world = scene.positions[:, : scene.num_observed][:, -history.shape[1]:]  # [m, H, 2]
-        mine, theirs = history[int(focal[0])], world[f]
-        pairs = matched_by_distance(history[:, -1], mine[-1], scene.positions[:, now], scene.positions[f, now])
-        frame_points = np.concatenate([mine, history[[i for i, _ in pairs], -1]])
-        world_points = np.concatenate([theirs, scene.positions[[j for _, j in pairs], now]])
-        return fit_frame(world_points, frame_points)
+        spread = [np.nanmax(np.linalg.norm(history[i] - np.nanmean(history[i], 0), axis=1), initial=0.0)
+                  for i in scored]
+        anchor = scored[int(np.nanargmax(spread))]
+        mine = history[anchor]
+        best, best_error = None, tol_m
+        for j in np.flatnonzero(scene.scored if scene.scored.any() else scene.focal):
+            pairs = matched_by_distance(history[:, -1], mine[-1], scene.positions[:, now], scene.positions[j, now])
+            frame_points = np.concatenate([mine, history[[i for i, _ in pairs], -1]])
+            world_points = np.concatenate([world[j], scene.positions[[k for _, k in pairs], now]])
+            frame = fit_frame(world_points, frame_points)
+            if frame is None:
+                continue
+            error = np.nanmax(np.linalg.norm(frame.to_frame(world_points) - frame_points, axis=1))
+            if error < best_error:
+                best, best_error = frame, error
+        return best
 
     def _lanes(self, scene, target, rows, reach_m: float = 80.0) -> list | None:
         """The scene's lanes within ``reach_m`` of its focal agent, in the prediction frame (None if the
