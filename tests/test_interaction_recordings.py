@@ -339,3 +339,22 @@ def test_fsn_eval_test_predictions_of_scenes_with_several_scored_agents_are_in_t
         for track in frame.to_frame(observed):
             gaps = [np.abs(track[v] - h[v]).max() if v.any() else np.inf for h, v in zip(history, valid)]
             assert min(gaps) < 1e-3, (i, min(gaps))
+        # each scored row names its own track: that track's observed positions are the row's history
+        tracks = predictions["track"][predictions["sample"] == i][target.eval_mask.numpy()]
+        mapped = frame.to_frame(scene.positions[tracks, : scene.num_observed][:, -history.shape[1]:])
+        assert (tracks >= 0).all() and np.abs(np.where(valid[..., None], mapped - history, 0)).max() < 1e-3
+    # the challenge's submission file: one row per scored agent and frame up to its chosen horizon
+    key = "FSN/frechet_kl/s0"
+    with (run / "eval-testsplit" / "submission_frechet_kl_s0.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0])[:9] == ["case_id", "track_id", "frame_id", "timestamp_ms", "agent_type", "track_to_predict",
+                                 "interesting_agent", "x1", "y1"] and "y6" in rows[0]
+    scored = np.flatnonzero(predictions["focal"])
+    assert len(rows) == int(predictions[f"chosen/{key}"][scored].sum())
+    first = rows[0]
+    row = scored[0]
+    scene = scenes[int(predictions["sample"][row])]
+    assert first["case_id"] == scene.scene_id and first["track_id"] == scene.track_ids[predictions["track"][row]]
+    assert int(first["frame_id"]) == round(scene.timestamps[scene.num_observed - 1] * 10) + 1
+    assert int(first["timestamp_ms"]) == 100 * int(first["frame_id"]) and first["track_to_predict"] == "1"
+    assert float(first["x2"]) == pytest.approx(float(predictions[f"traj/{key}"][row, 1, 0, 0]), abs=1e-3)

@@ -54,6 +54,7 @@ from fsn_plugin.protocol.frames import RigidFrame, fit_frame, matched_by_distanc
 from fsn_plugin.protocol.gate import control_minus_base, focal_minfde, gate
 from fsn_plugin.protocol.harness import run_comparison
 from fsn_plugin.protocol.manifest import Manifest
+from fsn_plugin.protocol.submission import write_submissions
 from fsn_plugin.protocol.training import Convergence, fit, load_trained, outcome, stage_seed
 from fsn_plugin.backbone import BackboneView
 from fsn_plugin.retrofit import FlexiSteps, FSNModel
@@ -889,6 +890,7 @@ class Protocol:
 
         Columns (one row per agent, in split order): ``sample``, ``agent``, ``focal``, ``scene_id`` (str),
         ``frame_known`` (False where the scene's frame could not be recovered: its trajectories are NaN),
+        ``track`` (the agent's track in the scene, by its last observed position; -1 where not found),
         and per model ``FSN/<variant>/s<seed>``: ``traj/<model>`` [agents, K, F, 2] city-frame positions (m;
         NaN after the chosen horizon), ``probs/<model>`` [agents, K], ``chosen/<model>`` [agents] (steps).
         """
@@ -900,11 +902,12 @@ class Protocol:
             sizes = torch.bincount(target.scene.cpu(), minlength=len(index)).tolist()
             frames = []
             for n, i in enumerate(index):
-                scene = samples.scenes[i]
-                frame = self._scene_frame(scene, target, torch.nonzero(target.scene == n).squeeze(1))
+                scene, rows = samples.scenes[i], torch.nonzero(target.scene == n).squeeze(1)
+                frame = self._scene_frame(scene, target, rows)
                 unknown += frame is None
                 frames += [frame] * sizes[n]
                 keep("scene_id", np.array([scene.scene_id] * sizes[n]))
+                keep("track", self._tracks(scene, target, rows, frame))
             keep("sample", np.repeat(np.asarray(index), sizes))
             keep("agent", np.concatenate([np.arange(k) for k in sizes]))
             keep("focal", target.eval_mask.cpu().numpy())
@@ -921,6 +924,26 @@ class Protocol:
                     keep(f"traj/{key}", world.astype(np.float32))
                     keep(f"probs/{key}", pred.probs.cpu().numpy())
                     keep(f"chosen/{key}", chosen.cpu().numpy())
-        write_columns(path, {name: np.concatenate(values) for name, values in parts.items()})
+        columns = {name: np.concatenate(values) for name, values in parts.items()}
+        write_columns(path, columns)
         self.log(f"predictions of {len(samples)} scenes written to {path}"
                  + (f"; {unknown} scenes without a recoverable frame (NaN trajectories)" if unknown else ""))
+        if samples.scenes[0].dataset == "interaction":
+            for written in write_submissions(columns, samples.scenes, path.parent):
+                self.log(f"submission (INTERACTION challenge format): {written}")
+
+    @staticmethod
+    def _tracks(scene, target, rows: torch.Tensor, frame: RigidFrame | None, tol_m: float = 0.05) -> np.ndarray:
+        """[rows] each batch row's track in ``scene``: the one last observed within ``tol_m`` of the row's last
+        observed position carried to the city frame (-1: no frame, no such track, or more than one)."""
+        out = np.full(len(rows), -1, dtype=np.int64)
+        if frame is None:
+            return out
+        history = target.history[rows].cpu().double().numpy()
+        history[~target.history_valid[rows].cpu().numpy()] = float("nan")
+        now = scene.positions[:, scene.num_observed - 1]  # [m, 2]
+        for n, last in enumerate(frame.to_world(history[:, -1])):
+            close = np.flatnonzero(np.linalg.norm(now - last, axis=1) < tol_m)
+            if len(close) == 1:
+                out[n] = close[0]
+        return out
