@@ -679,3 +679,25 @@ def test_argoverse1_messages_print_plain_numbers(av1_real):
         reader.read_scene(path)
     stamp = path.read_text().splitlines()[2].split(",")[0]
     assert f"at timestamp {float(stamp)}" in str(caught.value) and "np." not in str(caught.value)
+
+
+def test_interaction_case_files_named_as_the_dataset_names_them(interaction):
+    root, reader = interaction
+    rows = case_rows(1, range(1, 11), {1: (1.75, 1, 1)})
+    obs = write_csv(root / "test" / "DR_TEST_Loc_obs.csv", CASE_HEADER[:12], [r[:12] for r in rows])
+    (scene,) = reader.read(obs).scenes  # the test split's _obs suffix: the location's map
+    assert scene.city == "DR_TEST_Loc" and not scene.has_future
+    odd = write_csv(root / "test" / "DR_TEST_Loc_private.csv", CASE_HEADER[:12], [r[:12] for r in rows])
+    with pytest.raises(DataError) as caught:
+        reader.read(odd)
+    assert str(caught.value) == (f"{odd}: unknown map: no DR_TEST_Loc_private.osm_xy or DR_TEST_Loc_private.osm in "
+                                 f"{reader.map_dir} (a case file is named <location>_<split>.csv, split one of "
+                                 "train, val, test, obs)")
+
+
+def test_interaction_focal_agent_without_an_interesting_one_is_the_smallest_numeric_track_id(interaction):
+    root, reader = interaction
+    rows = case_rows(1, range(1, 41), {11: (1.75, 1, 0), 2: (5.25, 1, 0), 3: (40.0, 0, 0)})
+    (scene,) = reader.read(write_csv(root / "val" / "DR_TEST_Loc_val.csv", CASE_HEADER, rows)).scenes
+    assert scene.track_ids.tolist() == ["11", "2", "3"]  # string order
+    assert scene.track_ids[scene.focal].tolist() == ["2"]

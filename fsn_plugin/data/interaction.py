@@ -43,7 +43,7 @@ from fsn_plugin.data.scene import DataError, LaneMap, ReadResult, Scene
 
 TRACK_COLUMNS = ("track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy")
 OPTIONAL_COLUMNS = ("psi_rad", "length", "width")
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "val", "test", "obs")  # case-file suffixes: <location>_<split>.csv (test files: _obs)
 TRACK_FILE = re.compile(r"(vehicle|pedestrian)_tracks_(\d+)\.csv")  # a recording's files; groups: kind, number
 
 # WGS84 and the UTM constants of the Krüger series (Karney 2011, to third order in n)
@@ -164,6 +164,11 @@ def _floats(path: Path, name: str, values, lines, optional: bool = False) -> np.
     return out
 
 
+def _id_order(track_id: str) -> tuple:
+    """Sort key of a track id: numeric ids by value, before any other ids (by text)."""
+    return (0, int(track_id), "") if track_id.isdigit() else (1, 0, track_id)
+
+
 class InteractionReader:
     """Read INTERACTION track files or case files into :class:`~fsn_plugin.data.scene.Scene` s.
 
@@ -226,7 +231,9 @@ class InteractionReader:
             candidate = self.map_dir / f"{location}{suffix}"
             if candidate.exists():
                 return load_lanelet_map(str(candidate))
-        raise DataError(path, "unknown map", f"no {location}.osm_xy or {location}.osm in {self.map_dir}")
+        hint = f" (a case file is named <location>_<split>.csv, split one of {', '.join(SPLITS)})" \
+            if path.suffix == ".csv" and not TRACK_FILE.fullmatch(path.name) else ""
+        raise DataError(path, "unknown map", f"no {location}.osm_xy or {location}.osm in {self.map_dir}{hint}")
 
     def read(self, path: str | Path, lenient: bool = False) -> ReadResult:
         """The scenes of a case file, or of a recording given by its vehicle file (its pedestrian file is joined).
@@ -333,8 +340,8 @@ class InteractionReader:
         focal = np.zeros(n, dtype=bool)
         if "interesting_agent" in table:
             focal[track] = table["interesting_agent"] == 1
-        if not focal.any() and scored.any():
-            focal[np.flatnonzero(scored)[0]] = True
+        if not focal.any() and scored.any():  # the scored track of the smallest id, numerically ("2" before "11")
+            focal[min(np.flatnonzero(scored), key=lambda k: _id_order(ids[k]))] = True
         now = positions[valid[:, self.num_observed - 1], self.num_observed - 1]
         stamps = (first_frame + np.arange(steps)) * 0.1
         return Scene(dataset=self.dataset, source=str(path), scene_id=scene_id, city=city, timestamps=stamps,
