@@ -37,6 +37,7 @@ DEFAULTS: dict[str, Any] = {
         "val": None,
         "map_dir": None,
         "radius_m": 50.0,
+        "window_stride": 10,  # INTERACTION recordings: frames between the starts of consecutive windows
         "max_train": None,
         "max_val": None,
         "lenient": False,
@@ -153,7 +154,7 @@ RULES: dict[str, Callable[[Any], str | None]] = {
     "must be a folder or a non-empty list of folders",
     "data.val": _text(optional=True), "data.map_dir": _text(optional=True),
     "data.cache": _text(optional=True),
-    "data.radius_m": _number(float, 0, above=True),
+    "data.radius_m": _number(float, 0, above=True), "data.window_stride": _number(int, 1),
     "data.max_train": _number(int, 1, optional=True), "data.max_val": _number(int, 1, optional=True),
     "data.lenient": _flag, "data.in_memory": _flag, "data.workers": _number(int, 1),
     "horizons.future": _number(int, 1),
@@ -447,7 +448,7 @@ def load_config(source: str | Path | dict | None = None, overrides: list[str] = 
 CONTROL = re.compile(r"orig\+ft(?:([2-9]|[1-9]\d+)x)?")
 
 # the keys that determine the output of a stage; any other stage depends on every key but PRESENTATION
-DATA_KEYS = ("data.format", "data.train", "data.val", "data.map_dir", "data.radius_m", "data.max_train",
+DATA_KEYS = ("data.format", "data.train", "data.val", "data.map_dir", "data.radius_m", "data.window_stride", "data.max_train",
              "data.max_val", "data.lenient", "data.cache", "converge.dev_fraction")
 BACKBONE_KEYS = DATA_KEYS + ("seed", "device", "adapter", "model", "horizons.future", "train", "converge")  # IR, IT
 

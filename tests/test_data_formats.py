@@ -701,3 +701,20 @@ def test_interaction_focal_agent_without_an_interesting_one_is_the_smallest_nume
     (scene,) = reader.read(write_csv(root / "val" / "DR_TEST_Loc_val.csv", CASE_HEADER, rows)).scenes
     assert scene.track_ids.tolist() == ["11", "2", "3"]  # string order
     assert scene.track_ids[scene.focal].tolist() == ["2"]
+
+
+def test_data_window_stride_sets_the_recording_windows_and_is_validated(interaction):
+    from fsn_plugin.config import ConfigError, load_config
+    from fsn_plugin.protocol.runner import split_reader
+
+    root, reader = interaction
+    header = CASE_HEADER[1:12]
+    rows = [r[1:12] for r in case_rows(0, range(1, 101), {1: (1.75, 0, 0)}, extra=False)]
+    path = write_csv(root / "recorded_trackfiles" / "DR_TEST_Loc" / "vehicle_tracks_000.csv", header, rows)
+    config = load_config({"data": {"format": "interaction", "window_stride": 20}})
+    strided = split_reader(config, "interaction", reader.map_dir)
+    starts = [int(s.scene_id.rsplit("_", 1)[1]) for s in strided.read(path).scenes]
+    assert starts == [1, 21, 41, 61]  # windows of 40 frames every 20 frames over frames 1..100
+    for bad in (0, 2.5, True):
+        with pytest.raises(ConfigError, match="'data.window_stride' must be a positive integer"):
+            load_config({"data": {"window_stride": bad}})

@@ -84,6 +84,14 @@ class SampleSet(Dataset):
         return index, self.samples[index] if self.samples is not None else self.transform(self.scenes[index])
 
 
+def split_reader(config: dict, data_format: str, map_dir: str | Path, **options: Any):
+    """The reader of ``data_format`` with the run's data options: the lanes radius and, for INTERACTION
+    recordings, ``data.window_stride`` (a run written before the key: 10)."""
+    if data_format == "interaction":
+        options["window_stride"] = config["data"].get("window_stride", 10)
+    return make_reader(data_format, map_dir=str(map_dir), radius_m=config["data"]["radius_m"], **options)
+
+
 def train_folders(config: dict) -> list[str]:
     """``data.train`` as a list of folders (it may name one)."""
     folders = config["data"]["train"]
@@ -275,7 +283,7 @@ class Protocol:
         cache = Path(data["cache"]) if data["cache"] else self.run_dir / "cache"
 
         def work():
-            reader = make_reader(data["format"], map_dir=data["map_dir"], radius_m=data["radius_m"])
+            reader = split_reader(self.cfg, data["format"], data["map_dir"])
             listed = {"train": [f for folder in train_folders(self.cfg) for f in reader.files(folder)],
                       "val": reader.files(data["val"])}
             listed = {split: files[: data[f"max_{split}"]] if data[f"max_{split}"] else files
@@ -864,7 +872,7 @@ class Protocol:
                 raise ConfigError(f"fsn eval: {label} {path} is not a directory")
         out_dir = self.run_dir / f"eval-{name}"
         options = {"with_future": False} if test and data_format == "argoverse1" else {}
-        reader = make_reader(data_format, map_dir=str(map_dir), radius_m=self.cfg["data"]["radius_m"], **options)
+        reader = split_reader(self.cfg, data_format, map_dir, **options)
         existed = out_dir.exists()
         try:
             summary = prepare(reader, reader.files(str(data)), out_dir / "cache", workers=self.cfg["data"]["workers"],
