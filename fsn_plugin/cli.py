@@ -180,8 +180,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--device", help="None: the run's")
     p.add_argument("--test", action="store_true",
                    help="a split without futures: write predictions (predictions.npz) instead of metrics")
-    p.add_argument("--lenient", action="store_true",
-                   help="skip and count bad records of the split instead of stopping (default: the run's data.lenient)")
+    reading = p.add_mutually_exclusive_group()
+    reading.add_argument("--lenient", dest="lenient", action="store_const", const=True, default=None,
+                         help="skip and count bad records of the split instead of stopping (default: the run's "
+                              "data.lenient)")
+    reading.add_argument("--strict", dest="lenient", action="store_const", const=False,
+                         help="stop at the split's first bad record, whatever the run's data.lenient")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_eval)
 

@@ -303,6 +303,13 @@ def test_fsn_eval_reads_a_damaged_split_leniently_or_stops_leaving_nothing(finis
     err = capsys.readouterr().err.strip()
     assert err == f"fsn: error: {cases[0]}: bad row: line 4: 23 fields, header has 12", err
     assert not (run / "eval-damaged").exists()  # nothing left behind
+    from fsn_plugin.protocol.runner import Protocol
+
+    lenient_run = Protocol.finished(run, quiet=True)
+    lenient_run.cfg["data"]["lenient"] = True  # as a run with data.lenient: true
+    with pytest.raises(DataError, match="bad row: line 4"):  # --strict: the split's first bad record stops it
+        lenient_run.evaluate_split(split, data / "maps", "interaction", "damaged", lenient=False)
+    assert not (run / "eval-damaged").exists()
     assert main(command + ["--lenient"]) == 0
     index = json.loads((run / "eval-damaged" / "cache" / "index.json").read_text())
     assert [entry[:3] for entry in index["summary"]["skipped_by_file"]] == [[str(cases[0]), "bad line", 1]]

@@ -850,16 +850,17 @@ class Protocol:
         return self._report(models, self.run_dir, "val", self.cfg["name"], self.manifest)
 
     def evaluate_split(self, data: Path, map_dir: Path, data_format: str, name: str, test: bool = False,
-                       lenient: bool = False) -> Path:
+                       lenient: bool | None = None) -> Path:
         """``fsn eval``: every model of this finished run on another split, into ``<run>/eval-<name>/``.
 
         With ``test`` (a split without futures) no metric can be computed: it writes every FSN model's
-        adaptive predictions in the city frame instead (:meth:`_write_predictions`). ``lenient`` (or the
-        run's ``data.lenient``) skips and counts the split's bad records; a split that cannot be read
-        leaves no ``eval-<name>`` folder behind where there was none.
+        adaptive predictions in the city frame instead (:meth:`_write_predictions`). ``lenient`` skips and
+        counts the split's bad records (False: stops at the first; None: as the run's ``data.lenient``); a
+        split that cannot be read leaves no ``eval-<name>`` folder behind where there was none.
         """
+        lenient = self.cfg["data"]["lenient"] if lenient is None else lenient
         with default_dtype(self.dtype):
-            return self._evaluate_split(data, map_dir, data_format, name, test, lenient or self.cfg["data"]["lenient"])
+            return self._evaluate_split(data, map_dir, data_format, name, test, lenient)
 
     def _evaluate_split(self, data: Path, map_dir: Path, data_format: str, name: str, test: bool,
                         lenient: bool) -> Path:
