@@ -377,9 +377,7 @@ class Protocol:
         False: a stage of rank 0 alone), so every rank gets the same value."""
         def metric() -> float:
             sums = torch.zeros(len(horizons), 2, dtype=torch.float64, device=self.device)
-            batches = self.eval_batches(self.dev, shard=distributed) if distributed else \
-                ((self.to_device(b), i) for b, _, i in self._loader(self.dev, self.cfg["eval"]["batch_size"]))
-            for batch, _ in batches:
+            for batch, _ in self.eval_batches(self.dev, shard=distributed):
                 target, by_horizon = view.targets(batch), predict(batch)
                 for row, h in enumerate(horizons):
                     fde = agent_errors(by_horizon[h].traj, target.future, [h], target.valid)["minFDE"][target.eval_mask, 0]

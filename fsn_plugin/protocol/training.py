@@ -170,10 +170,8 @@ def fit(stage: str, modules: list[nn.Module], step: Callable[[object, nn.Module]
         log(f"[{stage}] resuming after epoch {start}/{epochs}")
     elif select is not None:
         history.append({"epoch": 0, "dev": measure(0)})
-    epoch = start - 1
     for epoch in range(start, epochs):
         if watch.done:
-            epoch -= 1
             break
         torch.manual_seed(stage_seed(seed, stage, epoch))
         for trained in modules:
@@ -222,7 +220,7 @@ def fit(stage: str, modules: list[nn.Module], step: Callable[[object, nn.Module]
             for logger in loggers:
                 logger.save()
         engine.barrier()
-    stopped = epoch + 1
+    stopped = history[-1]["epoch"] if history else 0
     if select is not None:
         for trained, weights in zip(modules, watch.best_weights):
             trained.load_state_dict(weights)
