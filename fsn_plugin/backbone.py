@@ -6,7 +6,7 @@ The protocol runs the IT and IR baselines through a :class:`BackboneView`, and
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import torch
@@ -33,6 +33,67 @@ def term_counts(terms: dict, agents: int, device) -> tuple[Tensor, Tensor]:
     return tuple(torch.as_tensor(counts[k], device=device, dtype=torch.float64) for k in ("reg", "cls"))
 
 
+def reached_on_any_rank(reached: Tensor) -> Tensor:
+    """[P] bool: whether parameter p got a gradient on any rank of the default process group (this rank's
+    flags alone outside one), so that every rank of a DDP training freezes the same parameters."""
+    if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+        return reached
+    flags = reached.to(torch.int32)
+    if torch.distributed.get_backend() == "nccl":
+        flags = flags.cuda()
+    torch.distributed.all_reduce(flags, op=torch.distributed.ReduceOp.MAX)
+    return flags.cpu().bool()
+
+
+def freeze_unreached(module: nn.Module, losses: Iterable[Callable[[], Tensor]]) -> list[str]:
+    """Freeze the trainable parameters of ``module`` that none of ``losses()`` reaches on any rank (so DDP
+    waits for no gradient that never comes, and AdamW skips them); gradients are left as they were.
+
+    Returns:
+        The dotted names of the parameters frozen.
+    """
+    named = [(name, p) for name, p in module.named_parameters() if p.requires_grad]
+    kept = [p.grad for _, p in named]
+    for _, p in named:
+        p.grad = None
+    for loss in losses:
+        loss().backward()
+    reached = reached_on_any_rank(torch.tensor([p.grad is not None for _, p in named], dtype=torch.bool))
+    frozen = []
+    for (name, p), grad, used in zip(named, kept, reached.tolist()):
+        if not used:
+            p.requires_grad_(False)
+            frozen.append(name)
+        p.grad = grad
+    return frozen
+
+
+def stage_of(spec: AdapterSpec, stage: str | None, adapter: str) -> str | None:
+    """The stage a view reads its rows from: ``stage`` checked against ``spec.stages`` (None: the first,
+    or None for a one-stage backbone)."""
+    if stage is None:
+        return spec.stages[0] if spec.stages else None
+    if stage not in spec.stages:
+        known = f"its stages: {', '.join(spec.stages)}" if spec.stages else "a one-stage backbone: no stage to choose"
+        raise PluginError(f"stage {stage!r}: adapter {adapter!r} cannot read its rows there ({known})")
+    return stage
+
+
+class DecoderRun(nn.Module):
+    """A backbone run up to and through its decoder, what follows the decoder not run:
+    ``forward(batch) -> (latent [N, D], decoder output)``. What a training at the decoder's stage runs,
+    inside one forward (a data-parallel wrapper of it all-reduces what it reaches)."""
+
+    def __init__(self, view: BackboneView) -> None:
+        super().__init__()
+        self.model = view.model
+        self.view = view
+
+    def forward(self, batch: Any) -> tuple[Tensor, Any]:
+        latent, call = self.view.encode(batch)
+        return latent, self.view.decoder(*call.args, **call.kwargs)
+
+
 class BackboneView:
     """A backbone, its adapter's hooks bound to it, and per-call capture of its latent and decoder call.
 
@@ -52,8 +113,14 @@ class BackboneView:
         if not self.spec.agent_separable and not self.manager.hook.fsn_select_output.get_hookimpls():
             raise PluginError(f"adapter {self.manager.name!r}: a decoder declared not agent-separable needs "
                               "the fsn_select_output hook")
+        self.stage = stage_of(self.spec, self.manager.stage, self.manager.name)
+        # at a multi-stage backbone's decoder stage the baselines are the decoder's output, the forward ends there
+        self.at_decoder = bool(self.spec.stages) and self.stage == self.spec.stages[0]
         self.attached = False
         self.attach()
+        self.train_module: nn.Module = DecoderRun(self) if self.at_decoder else model
+        """What a training step runs (and a DDP wrapper wraps): the backbone, or at the decoder's stage its
+        :class:`DecoderRun`."""
 
     def attach(self) -> None:
         """Install the capture hooks (done on construction; again after :meth:`remove`)."""
@@ -112,20 +179,25 @@ class BackboneView:
     def training_step(self, batch: Any, horizon: int, forward: nn.Module | None = None,
                       reduce: Callable[[Tensor], Tensor] | None = None) -> tuple[dict[str, Tensor], Tensor, Any]:
         """The backbone's own loss ``{"reg", "cls", "total"}`` on ``batch``, through its forward
-        (``fsn_backbone_loss`` on the model's output where the adapter has it, else ``fsn_loss`` on it),
-        with the latent [N, D] and the model's output of that forward.
+        (``fsn_backbone_loss`` on the model's output where the adapter has it, else ``fsn_loss`` on it; at the
+        decoder's stage ``fsn_loss`` on the decoder's output, the forward ended there), with the latent
+        [N, D] and the output of that forward (at the decoder's stage: the decoder's).
 
         Args:
-            forward: what to call instead of the backbone (its DDP wrapper, say: gradients are then
-                all-reduced); it must run this backbone.
+            forward: what to call instead of :attr:`train_module` (its DDP wrapper, say: gradients are then
+                all-reduced); it must run that module.
             reduce: under data parallelism, a sum over ranks: each mean is then taken over the global
                 item count (the loss's ``counts``), scaled by the world size (see
                 :mod:`fsn_plugin.objective`).
         """
-        with self.observe() as recording:
-            output = (forward or self.model)(batch if isinstance(batch, Tensor) else copy.copy(batch))
-        terms = self.manager.hook.fsn_backbone_loss(model=self.model, batch=batch, output=output, horizon=horizon)
-        latent, _ = self.captured(recording, batch)
+        if self.at_decoder:
+            latent, output = (forward or self.train_module)(batch)
+            terms = None
+        else:
+            with self.observe() as recording:
+                output = (forward or self.model)(batch if isinstance(batch, Tensor) else copy.copy(batch))
+            terms = self.manager.hook.fsn_backbone_loss(model=self.model, batch=batch, output=output, horizon=horizon)
+            latent, _ = self.captured(recording, batch)
         if terms is None:
             terms = self.loss(batch, output, torch.arange(latent.shape[0], device=latent.device), horizon)
         reg, cls = terms["reg"], terms["cls"]
@@ -137,18 +209,24 @@ class BackboneView:
         return {"reg": reg, "cls": cls, "total": reg + cls}, latent, output
 
     def output_prediction(self, batch: Any, output: Any) -> Prediction:
-        """Every agent's prediction from the output of one forward of the backbone on ``batch``."""
-        if self.manager.hook.fsn_backbone_prediction.get_hookimpls():
+        """Every agent's prediction from the output of one forward of :meth:`training_step` on ``batch``."""
+        if self.manager.hook.fsn_backbone_prediction.get_hookimpls() and not self.at_decoder:
             return self.manager.hook.fsn_backbone_prediction(model=self.model, batch=batch, output=output)
         agents = self.targets(batch).scene  # the model's output is its decoder's (as fsn_loss reads it)
         return self.prediction(batch, output, torch.arange(len(agents), device=agents.device))
 
     def backbone_prediction(self, batch: Any) -> Prediction:
         """The backbone's own prediction of every agent (the IT / IR baselines): from its forward's output
-        through ``fsn_backbone_prediction`` where the adapter has it, else from its decoder's output."""
-        if self.manager.hook.fsn_backbone_prediction.get_hookimpls():
+        through ``fsn_backbone_prediction`` where the adapter has it, else (and at the decoder's stage) from
+        its decoder's output."""
+        if self.manager.hook.fsn_backbone_prediction.get_hookimpls() and not self.at_decoder:
             return self.output_prediction(batch, self.model(batch if isinstance(batch, Tensor) else copy.copy(batch)))
         return self.prediction(batch, *self.decoder_output(batch))
+
+    def freeze_unreached(self, batch: Any, horizon: int) -> list[str]:
+        """Freeze what the backbone's own loss on ``batch`` reaches on no rank (at the decoder's stage: the
+        stages after the decoder); run before a training of :attr:`train_module`. Returns their names."""
+        return freeze_unreached(self.train_module, [lambda: self.training_loss(batch, horizon)["total"]])
 
     # ---------------------------------------------------------------- the adapter's hooks, bound
 

@@ -31,6 +31,9 @@ DEFAULTS: dict[str, Any] = {
     "device": "cpu",
     "adapter": "example",
     "model": {},
+    # a multi-stage backbone's stage that every row (IT, IR, IR+ft, FSN, labels) is read from: one of its
+    # adapter's AdapterSpec.stages (hpnet: propose); null: the adapter's first; a one-stage backbone has none
+    "backbone_stage": None,
     "data": {
         "format": "argoverse1",
         "train": None,  # a folder or a list of folders
@@ -148,7 +151,7 @@ def _flags(value: Any) -> str | None:
 # the rule of every key that CHOICES and the checks in _validate do not cover
 RULES: dict[str, Callable[[Any], str | None]] = {
     "seed": _number(int, 0), "base_seeds": _flag,
-    "adapter": _text(),
+    "adapter": _text(), "backbone_stage": _text(optional=True),
     "data.train": lambda value: None if value is None or isinstance(value, str) or (
         isinstance(value, list) and value and all(isinstance(v, str) for v in value)) else
     "must be a folder or a non-empty list of folders",
@@ -450,7 +453,8 @@ CONTROL = re.compile(r"orig\+ft(?:([2-9]|[1-9]\d+)x)?")
 # the keys that determine the output of a stage; any other stage depends on every key but PRESENTATION
 DATA_KEYS = ("data.format", "data.train", "data.val", "data.map_dir", "data.radius_m", "data.window_stride", "data.max_train",
              "data.max_val", "data.lenient", "data.cache", "converge.dev_fraction")
-BACKBONE_KEYS = DATA_KEYS + ("seed", "device", "adapter", "model", "horizons.future", "train", "converge")  # IR, IT
+BACKBONE_KEYS = DATA_KEYS + ("seed", "device", "adapter", "model", "backbone_stage", "horizons.future", "train",
+                             "converge")  # IR, IT
 
 
 # what only the comparison's evaluation reads: no training stage depends on them

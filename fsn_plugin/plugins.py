@@ -156,9 +156,11 @@ def get_adapter(adapter: str | Any) -> Any:
 
 
 class AdapterManager:
-    """The plugin manager of one wrapped model: its adapter, validated, behind ``.hook``."""
+    """The plugin manager of one wrapped model: its adapter, validated, behind ``.hook``, and the backbone
+    stage its rows are read from (``stage``: one of ``AdapterSpec.stages``; None: the first, if any)."""
 
-    def __init__(self, adapter: str | Any, required: tuple[str, ...] = RETROFIT_HOOKS) -> None:
+    def __init__(self, adapter: str | Any, required: tuple[str, ...] = RETROFIT_HOOKS, stage: str | None = None) -> None:
+        self.stage = stage
         self.adapter = get_adapter(adapter)
         self.name = adapter if isinstance(adapter, str) else type(adapter).__name__
         self.manager = _new_manager()

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from fsn_plugin.backbone import BackboneView
+from fsn_plugin.backbone import BackboneView, freeze_unreached
 from fsn_plugin.capture import Recording
 from fsn_plugin.nn import APMHead, DynamicDecoderBank, RoutedGroup
 from fsn_plugin.objective import fsn_losses
@@ -155,18 +155,6 @@ class FlexiSteps(nn.Module):
         return fsn_losses(self, batch, labels, latent, call, **options)
 
 
-def reached_on_any_rank(reached: Tensor) -> Tensor:
-    """[P] bool: whether parameter p got a gradient on any rank of the default process group (this rank's
-    flags alone outside one), so that every rank of a DDP training freezes the same parameters."""
-    if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
-        return reached
-    flags = reached.to(torch.int32)
-    if torch.distributed.get_backend() == "nccl":
-        flags = flags.cuda()
-    torch.distributed.all_reduce(flags, op=torch.distributed.ReduceOp.MAX)
-    return flags.cpu().bool()
-
-
 class FSNModel(nn.Module):
     """A backbone with FSN attached.
 
@@ -199,25 +187,17 @@ class FSNModel(nn.Module):
         once and every parameter it leaves without a gradient is frozen too: the backbone's modules after
         its decoder, which FSN's forward never reaches (HPNet's refinement stage). Their AdamW update would
         be skipped anyway; frozen, DDP does not wait for them. Under DDP a parameter stays trainable if
-        any rank's batch reached it (:func:`reached_on_any_rank`); ``probes`` (``(batch, labels)`` pairs,
+        any rank's batch reached it (:func:`~fsn_plugin.backbone.freeze_unreached`); ``probes`` (``(batch, labels)`` pairs,
         the micro-batches of a step) probe several batches, a parameter reached by any stays trainable.
-        Gradients are cleared afterwards.
+        Gradients are left as they were.
         """
         self.fsn.backbone.decoder.requires_grad_(False)
         self.fsn.apm.requires_grad_(train_apm)
         probes = list(probes) + ([(batch, labels)] if batch is not None else [])
         if probes:
-            trainable = [p for p in self.parameters() if p.requires_grad]
-            kept = [p.grad for p in trainable]
-            for p in trainable:
-                p.grad = None
-            for probe, probe_labels in probes:
-                self(probe, labels=probe_labels, mode="loss", **loss_options)["total"].backward()
-            reached = reached_on_any_rank(torch.tensor([p.grad is not None for p in trainable]))
-            for p, grad, used in zip(trainable, kept, reached.tolist()):
-                if not used:
-                    p.requires_grad_(False)
-                p.grad = grad
+            freeze_unreached(self, [lambda probe=probe, probe_labels=probe_labels:
+                                    self(probe, labels=probe_labels, mode="loss", **loss_options)["total"]
+                                    for probe, probe_labels in probes])
         return self
 
     def losses(self, batch: Any, labels: Tensor | None, **options) -> dict[str, Tensor]:

@@ -115,7 +115,10 @@ def _check_inference(view: BackboneView, batch: Any) -> None:
     _require(pred.scores == spec.mode_scores, "fsn_prediction", f"Prediction(scores={pred.scores!r}) but the spec "
              f"declares mode_scores={spec.mode_scores!r}")
     if post_processed:  # its scores may be of another kind (HPNet: probabilities after refinement only)
-        _check_prediction(view.backbone_prediction(batch), "fsn_backbone_prediction", n, spec.future_steps, spec)
+        _check_prediction(hook.fsn_backbone_prediction(model=model, batch=batch, output=own), "fsn_backbone_prediction",
+                          n, spec.future_steps, spec)
+    if view.at_decoder:  # the baselines of a multi-stage backbone read at its decoder's stage
+        _check_prediction(view.backbone_prediction(batch), "fsn_prediction", n, spec.future_steps, spec)
     some = torch.arange(0, n, 2, device=latent.device)
     if spec.agent_separable:
         part_call = view.select(call, some)
@@ -182,8 +185,13 @@ def _check_bank_decoders(view: BackboneView, call, batch: Any, index: Tensor, pr
 def _check_loss(view: BackboneView, batch: Any) -> None:
     terms = view.loss(batch, *view.decoder_output(batch), view.spec.future_steps)
     _check_terms(terms, "fsn_loss")
-    if view.manager.hook.fsn_backbone_loss.get_hookimpls():
-        _check_terms(view.training_loss(batch, view.spec.future_steps), "fsn_backbone_loss")
+    hook = view.manager.hook
+    if hook.fsn_backbone_loss.get_hookimpls():
+        output = view.model(copy.copy(batch))
+        _check_terms(hook.fsn_backbone_loss(model=view.model, batch=batch, output=output, horizon=view.spec.future_steps),
+                     "fsn_backbone_loss")
+    if view.at_decoder:
+        _check_terms(view.training_loss(batch, view.spec.future_steps), "fsn_loss")
 
 
 FRAME_FIT_STEPS = 400

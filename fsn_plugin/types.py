@@ -30,6 +30,11 @@ class AdapterSpec:
             on all (False: the bank runs the full call and keeps rows with ``fsn_select_output``).
         mode_scores: what ``Prediction.logits`` of ``fsn_prediction`` holds: ``logits`` (softmax gives the probabilities),
             ``probs`` (already probabilities) or ``none`` (no mode scores: uniform).
+        stages: a multi-stage backbone's prediction stages that every row (IT, IR, IR+ft, FSN, the labels)
+            can be read from, the first the decoder's (HPNet: ``("propose",)``). At the decoder's stage the
+            baselines are the decoder's output (``fsn_prediction``, trained with ``fsn_loss``) and the
+            forward ends at the decoder: what follows it is neither run nor trained. Empty (the default): a
+            one-stage backbone, its baselines read from its forward's output.
     """
 
     latent_path: str
@@ -42,6 +47,7 @@ class AdapterSpec:
     repeated_calls: str = "error"
     agent_separable: bool = True
     mode_scores: str = "logits"
+    stages: tuple[str, ...] = ()
 
 
 class DecoderCall(NamedTuple):

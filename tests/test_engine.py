@@ -271,9 +271,15 @@ def test_a_run_killed_on_one_rank_resumes_to_the_uninterrupted_numbers(runs, syn
     os.killpg(process.pid, signal.SIGKILL)  # the job goes down with it, as a scheduler would take it down
     process.wait()
     assert json.loads(manifest.read_text())["stages"]["fsn_frechet_kl_s0"]["status"] == "running"
+    logs = tmp_path / "two" / "logs" / "csv"
+    before = (logs / "version_0" / "metrics.csv").read_text()
+    assert "ir/total" in before
     finish(launch(config, *TWO))
     for key, value in np.load(runs / "two" / "per_agent.npz").items():
         assert np.array_equal(np.load(tmp_path / "two" / "per_agent.npz")[key], value, equal_nan=True), key
+    # the resumed process logs beside what the killed one wrote, which stays as it was
+    assert (logs / "version_0" / "metrics.csv").read_text() == before
+    assert "fsn_frechet_kl_s0/total" in (logs / "version_1" / "metrics.csv").read_text()
 
 
 def test_spawned_ranks_give_the_numbers_of_relaunched_ones(runs, synthetic_data, tmp_path):

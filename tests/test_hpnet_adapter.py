@@ -5,6 +5,7 @@ import torch
 from torch_geometric.data import Batch
 
 from fsn_hpnet.model import HPNet, to_global
+from fsn_plugin.backbone import BackboneView
 from fsn_plugin.plugins import AdapterManager
 from fsn_plugin.retrofit import retrofit
 from fsn_plugin.testing import check_adapter
@@ -40,6 +41,22 @@ def interaction(real_data, manager):
     return samples(manager, scenes[:2], "interaction")
 
 
+@pytest.fixture(scope="module")
+def interaction_pairs(manager, tmp_path_factory):
+    """Two generated INTERACTION cases with several agents to predict each (the shared test scenario has one)."""
+    from fsn_plugin.data.interaction import InteractionReader
+    from fsn_plugin.data.synthetic_interaction import generate_interaction_dataset
+
+    data = tmp_path_factory.mktemp("interaction")
+    generate_interaction_dataset(data, num_train=8, num_val=1, seed=0, workers=1)
+    reader = InteractionReader(data / "maps")
+    scenes = [scene for path in sorted((data / "train").glob("*.csv")) for scene in reader.read(path).scenes]
+    batch = samples(manager, scenes[:2], "interaction")
+    agent = batch["agent"]
+    assert all(int((agent["category"][agent["batch"] == k] == 1).sum()) >= 2 for k in range(2))
+    return batch
+
+
 def model(variant):
     torch.manual_seed(0)
     return HPNet(variant, **SMALL).eval()
@@ -50,22 +67,57 @@ def test_the_hpnet_adapter_passes_check_adapter(variant, av1, interaction):
     check_adapter("hpnet", model(variant), av1 if variant == "argoverse" else interaction)
 
 
-def test_fsn_rows_come_from_the_proposal_stage_and_baselines_from_the_refined_output(av1):
-    net = model("argoverse")
+@pytest.mark.parametrize("variant", ["argoverse", "interaction"])
+def test_every_row_comes_from_the_proposal_stage(variant, av1, interaction):
+    # the paper's setting: the baselines (IT, IR, IR+ft) are the last historical step's proposal, as FSN's bank
+    batch = av1 if variant == "argoverse" else interaction
+    net = model(variant)
     fsn = retrofit(net, "hpnet", HORIZONS).eval()
     fsn.fsn.warm_start_bank()
+    assert fsn.fsn.backbone.stage == "propose" and fsn.fsn.backbone.at_decoder
     with torch.no_grad():
-        propose, refined, prob = net(av1)
-        baseline = fsn.fsn.backbone.backbone_prediction(av1)
-        fixed = {h: fsn(av1, horizon=h).prediction for h in HORIZONS}
-    torch.testing.assert_close(baseline.traj, refined[:, -1])
-    torch.testing.assert_close(baseline.probs, prob[:, -1])
+        propose = net(batch)[0]
+        baseline = fsn.fsn.backbone.backbone_prediction(batch)
+        fixed = {h: fsn(batch, horizon=h).prediction for h in HORIZONS}
+    torch.testing.assert_close(baseline.traj, propose[:, -1], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(baseline.probs, torch.full_like(baseline.probs, 1 / 6))  # the proposal has no scores
     for h in HORIZONS:  # the warm-started head for h reproduces the last step's proposal over h steps
         torch.testing.assert_close(fixed[h].traj[:, :, :h], propose[:, -1, :, :h], atol=1e-4, rtol=1e-4)
         assert torch.isnan(fixed[h].traj[:, :, h:]).all()
         torch.testing.assert_close(fixed[h].probs, torch.full_like(fixed[h].probs, 1 / 6))
-    latent, _ = fsn.fsn.backbone.encode(av1)
-    assert latent.shape == (av1["agent"].num_nodes, 16)
+    latent, _ = fsn.fsn.backbone.encode(batch)
+    assert latent.shape == (batch["agent"].num_nodes, 16)
+
+
+REFINEMENT = {"proposal_to_anchor", "t2n_attn_layer", "l2n_attn_layer", "n2n_a_attn_layers", "n2n_h_attn_layers",
+              "n2n_s_attn_layers", "traj_refine", "prob_decoder", "m2m_s_emb_layer"}  # the last embeds n2n_s edges
+
+
+@pytest.mark.parametrize("variant", ["argoverse", "interaction"])
+def test_the_baselines_train_with_hpnets_proposal_loss_and_leave_refinement_alone(variant, av1, interaction_pairs,
+                                                                                    manager):
+    batch = av1 if variant == "argoverse" else interaction_pairs
+    net = model(variant)
+    view = BackboneView(net, manager)
+    ran = set()
+    hooks = [module.register_forward_hook(lambda m, a, o, name=name: ran.add(name))
+             for name, module in net.Backbone.named_children()]
+    own = view.training_loss(batch, 30)
+    for hook in hooks:
+        hook.remove()
+    torch.testing.assert_close(own["total"], net.loss(batch)["propose"])  # HPNet's own proposal term
+    fsn = retrofit(net, "hpnet", HORIZONS)
+    fsn.fsn.warm_start_bank()
+    latent, call = fsn.fsn.backbone.encode(batch)
+    everyone = torch.arange(len(latent))
+    group = fsn.fsn.bank.run(30, call, everyone)  # FSN's loss of the warm-started sub-decoder at F: HPNet's
+    bank = fsn.fsn.backbone.loss(batch, group.output, everyone, 30)  # (INTERACTION: its joint mode per scene)
+    torch.testing.assert_close(bank["reg"], net.loss(batch)["propose"], atol=1e-5, rtol=1e-5)
+    assert own["cls"] == 0 and not REFINEMENT & ran  # the forward ended at traj_propose
+    frozen = view.freeze_unreached(batch, 30)
+    present = REFINEMENT - ({"prob_decoder"} if variant == "interaction" else set())
+    assert {name.split(".")[2] for name in frozen} == present and all(name.startswith("model.Backbone.") for name in frozen)
+    assert all(p.requires_grad for name, p in net.named_parameters() if name.split(".")[1] not in present)
 
 
 def test_the_latent_is_the_mean_over_modes_of_the_last_steps_proposal_tokens(av1):
@@ -102,8 +154,7 @@ def test_training_through_forward_with_hpnets_losses(av1):
     net = model("argoverse")  # eval mode: no dropout, so two forwards agree
     fsn = retrofit(net, "hpnet", HORIZONS)
     own = fsn.fsn.backbone.training_loss(av1, 30)
-    assert torch.isfinite(own["total"]) and own["cls"] > 0  # propose + refine Huber, probability cross-entropy
-    torch.testing.assert_close(own["total"], net.loss(av1)["total"])
+    torch.testing.assert_close(own["total"], net.loss(av1)["propose"])
     labels = torch.tensor(HORIZONS)[torch.arange(av1["agent"].num_nodes) % 3]
     terms = fsn.prepare_training()(av1, labels=labels, mode="loss", route="all", lambda_kl=0.5)
     terms["total"].backward()

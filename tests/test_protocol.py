@@ -205,12 +205,18 @@ def test_fsn_eval_refuses_what_it_cannot_evaluate(finished, tmp_path, capsys):
 def test_bad_input_is_one_line_and_exit_code_2(finished, synthetic_data, tmp_path, capsys):
     run, _ = finished
     config = tiny_config(synthetic_data, tmp_path, name="bad")
+    hpnet = tmp_path / "hpnet.yaml"
+    hpnet.write_text(yaml.safe_dump({**yaml.safe_load(config.read_text()), "adapter": "hpnet", "model": {"hidden_dim": 16}}))
     cases = [
         (["run", config, "-o", "train.epoch=1"], "unknown key 'train.epoch'"),
         (["run", config, "-o", "horizons.table=[5,40]"], "horizons.table: horizon 40 outside 1..30"),
         (["run", config, "-o", "data.train=/no/such/folder"], "data.train: /no/such/folder is not a directory"),
         (["run", config, "-o", "adapter=nonexistent"], "adapter 'nonexistent' is not installed"),
         (["run", config, "-o", "model.depth=3"], "unknown key 'model.depth' for adapter 'example'"),
+        (["run", config, "-o", "backbone_stage=propose"],
+         "backbone_stage: stage 'propose': adapter 'example' cannot read its rows there (a one-stage backbone"),
+        (["run", hpnet, "-o", "backbone_stage=refine"],
+         "stage 'refine': adapter 'hpnet' cannot read its rows there (its stages: propose)"),
         (["run", tmp_path / "missing.yaml"], "cannot read"),
         (["run", config, "-o", "ablation.scores=[frechet,nope]"], "'ablation.scores' names the unknown score 'nope'"),
         (["run", config, "-o", "horizons.future=31"], "'horizons.future' is 31, but argoverse1 scenes hold 30"),

@@ -191,7 +191,7 @@ def test_batch_labels_is_the_argmin_of_the_backbones_own_scores(example_model, e
 
 
 def _reached_on_rank(rank: int, init: str, out: str) -> None:
-    from fsn_plugin.retrofit import reached_on_any_rank
+    from fsn_plugin.backbone import reached_on_any_rank
 
     torch.distributed.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
     try:
@@ -205,7 +205,7 @@ def test_ranks_freeze_only_what_no_rank_reached(tmp_path):
     """Two gloo ranks whose probe batches reached different parameters keep the union trainable, both."""
     import torch.multiprocessing as mp
 
-    from fsn_plugin.retrofit import reached_on_any_rank
+    from fsn_plugin.backbone import reached_on_any_rank
 
     mp.spawn(_reached_on_rank, args=(f"file://{tmp_path / 'store'}", str(tmp_path / "reached")), nprocs=2)
     for rank in (0, 1):

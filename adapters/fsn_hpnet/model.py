@@ -514,6 +514,24 @@ def hpnet_variant(model: nn.Module) -> str:
     return "argoverse" if hasattr(model.Backbone, "prob_decoder") else "interaction"
 
 
+def trained_modes(model: nn.Module, data, errors: Tensor, agents: Tensor) -> tuple[Tensor, Tensor]:
+    """The modes HPNet trains, for ``errors`` [n, H, K] (each proposal's summed L2 over valid future steps)
+    of the agents ``agents`` [n] (rows of ``data["agent"]``).
+
+    Returns:
+        ``(kept [n] bool, best [n', H])``: Argoverse keeps every agent, each (agent, historical step) its
+        best mode; INTERACTION keeps the agents to predict (``agent.category`` 1), each scene and step one
+        mode for all of them, the best summed over them.
+    """
+    if hpnet_variant(model) == "argoverse":
+        return torch.ones(len(errors), dtype=torch.bool, device=errors.device), errors.argmin(-1)
+    agent = data["agent"]
+    kept = agent["category"][agents] == 1
+    scene = _batch_of(agent, agent["category"].numel(), errors.device)[agents][kept]
+    scenes = int(data.num_graphs) if hasattr(data, "num_graphs") else 1
+    return kept, sum_into(errors[kept], scene, scenes).argmin(-1)[scene]
+
+
 def hpnet_loss(model: nn.Module, data, output: tuple[Tensor, ...]) -> dict[str, Tensor]:
     """The authors' training loss of ``model``'s ``output`` on ``data`` (this HPNet or an official one).
 
@@ -529,15 +547,8 @@ def hpnet_loss(model: nn.Module, data, output: tuple[Tensor, ...]) -> dict[str, 
     target, mask = future_targets(agent["position"], agent["visible_mask"], H, Fs)
     visible = agent["visible_mask"][:, :H]
     errors = (torch.norm(propose - target.unsqueeze(2), dim=-1) * mask.unsqueeze(2)).sum(-1)  # [N, H, K]
-    if variant == "interaction":
-        chosen = agent["category"] == 1
-        propose, refine, target, mask, errors, visible = (x[chosen] for x in (propose, refine, target, mask,
-                                                                               errors, visible))
-        scene = _batch_of(agent, chosen.numel(), errors.device)[chosen]
-        scenes = int(data.num_graphs) if hasattr(data, "num_graphs") else 1
-        best = sum_into(errors, scene, scenes).argmin(-1)[scene]  # [n, H]
-    else:
-        best = errors.argmin(-1)  # [N, H]
+    kept, best = trained_modes(model, data, errors, torch.arange(len(errors), device=errors.device))
+    propose, refine, target, mask, visible = (x[kept] for x in (propose, refine, target, mask, visible))
     rows = torch.arange(best.shape[0], device=best.device)[:, None]
     steps = torch.arange(best.shape[1], device=best.device)[None, :]
     keep = predict_mask(visible, model.num_visible_steps)

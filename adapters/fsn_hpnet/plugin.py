@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from torch_geometric.data import Batch
 
 from fsn_hpnet.model import (DEFAULTS, HPNet, TwoLayerMLP, future_targets, hpnet_loss, hpnet_variant, huber,
-                             predict_mask, to_global)
+                             predict_mask, to_global, trained_modes)
 from fsn_hpnet.transform import hpnet_argoverse_transform, hpnet_interaction_transform, truncate_history
 from fsn_plugin.hookspecs import hookimpl
 from fsn_plugin.types import AdapterSpec, DecoderCall, Prediction, Target, checked_history_steps
@@ -69,7 +69,7 @@ class HPNetAdapter:
         return AdapterSpec(latent_path=f"Backbone.m2m_s_attn_layers.{backbone.num_attn_layers - 1}",
                            decoder_path="Backbone.traj_propose", feature_path="mlp.1",
                            latent_dim=backbone.hidden_dim, future_steps=model.num_future_steps,
-                           num_modes=model.num_modes, mode_scores="none")
+                           num_modes=model.num_modes, mode_scores="none", stages=("propose",))
 
     @hookimpl
     def fsn_latent(self, model, batch, captured):
@@ -126,8 +126,10 @@ class HPNetAdapter:
 
     @hookimpl
     def fsn_loss(self, model, batch, output, index, horizon):
-        """HPNet's proposal loss for f = ``horizon`` steps: Huber on each (agent, historical step)'s best
-        mode (summed L2 of the proposal), at the steps HPNet trains (``num_visible_steps`` visible)."""
+        """HPNet's proposal loss for f = ``horizon`` steps: Huber on the mode HPNet trains (Argoverse: each
+        (agent, historical step)'s best by the summed L2 of the proposal; INTERACTION: one per scene and step
+        for its agents to predict among ``index``, the only agents trained there), at the steps HPNet
+        trains (``num_visible_steps`` visible). At f = F on all agents it is HPNet's own ``propose`` term."""
         agent = batch["agent"]
         H = model.num_historical_steps
         proposal = _proposal(model, output, len(index))  # [n, H, K, f, 2], frames of (agent, step)
@@ -137,8 +139,9 @@ class HPNetAdapter:
         target, mask = future_targets(agent["position"][index], agent["visible_mask"][index], H, model.num_future_steps)
         target, mask = target[:, :, :horizon], mask[:, :, :horizon]
         errors = (torch.norm(traj - target.unsqueeze(2), dim=-1) * mask.unsqueeze(2)).sum(-1)  # [n, H, K]
-        best = errors.argmin(-1)
-        keep = predict_mask(agent["visible_mask"][index, :H], model.num_visible_steps)
+        kept, best = trained_modes(model, batch, errors, index)
+        traj, target, mask = traj[kept], target[kept], mask[kept]
+        keep = predict_mask(agent["visible_mask"][index[kept], :H], model.num_visible_steps)
         chosen = torch.take_along_dim(traj, best[..., None, None, None], 2).squeeze(2)  # [n, H, f, 2]
         points = mask[keep]
         zero = traj.sum() * 0.0

@@ -104,7 +104,8 @@ class Harness:
             batches = (lambda every: lambda epoch: Repeated(every(epoch), updates, protocol.engine.accumulate))(batches)
         protocol.fit_stage(name, modules, on_device, batches,
                            self.cfg["compare"]["epochs"] * repeat, protocol.finetune_lr(), self.cfg["train"]["grad_clip"],
-                           protocol.backbone_minfde(view, self.F), seed=seed, module=module, prepare=prepare,
+                           protocol.backbone_minfde(view, self.F), seed=seed, module=module or view.train_module,
+                           prepare=protocol.backbone_training(view, self.F, prepare),
                            after_backward=after_backward)
 
     def reduce_mean(self, value: Tensor) -> Tensor:

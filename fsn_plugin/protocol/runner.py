@@ -46,7 +46,7 @@ from fsn_plugin.horizons import round_up
 from fsn_plugin.io import atomic_torch_save, atomic_write_json, load_checkpoint
 from fsn_plugin.metrics import agent_errors
 from fsn_plugin.nn import APMHead
-from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager, get_score
+from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager, PluginError, get_score
 from fsn_plugin.progress import progress_bar
 from fsn_plugin.protocol.engine import Engine, default_dtype, precision_dtype
 from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, write_columns
@@ -56,7 +56,7 @@ from fsn_plugin.protocol.harness import run_comparison
 from fsn_plugin.protocol.manifest import Manifest
 from fsn_plugin.protocol.submission import write_submissions
 from fsn_plugin.protocol.training import Convergence, fit, load_trained, outcome, stage_seed
-from fsn_plugin.backbone import BackboneView
+from fsn_plugin.backbone import BackboneView, stage_of
 from fsn_plugin.retrofit import FlexiSteps, FSNModel
 from fsn_plugin.score.scores import horizon_labels, horizon_scores
 from fsn_plugin.types import Prediction, move_batch
@@ -151,13 +151,19 @@ class Protocol:
         self.cfg, self.quiet = config, quiet
         train = {**DEFAULTS["train"], **config["train"]}  # a finished run's config may predate a key
         self.engine = Engine(engine.fabric, accumulate=train["accumulate"])
-        self.manager = AdapterManager(config["adapter"], required=RETROFIT_HOOKS + PROTOCOL_HOOKS)
+        self.manager = AdapterManager(config["adapter"], required=RETROFIT_HOOKS + PROTOCOL_HOOKS,
+                                      stage=config.get("backbone_stage"))
         defaults = self.manager.hook.fsn_model_options()
         unknown = sorted(set(config["model"]) - set(defaults))
         if unknown:
             raise ConfigError(f"config: unknown key 'model.{unknown[0]}' for adapter {config['adapter']!r} "
                               f"(its options: {', '.join(sorted(defaults))})")
         self.options = {**defaults, **config["model"], "future_steps": config["horizons"]["future"]}
+        try:  # the stage is checked against the adapter's spec of a model built here, before any data is read
+            stage_of(self.manager.hook.fsn_spec(model=self.manager.hook.fsn_build_model(
+                options=self.options, horizon=config["horizons"]["future"])), self.manager.stage, self.manager.name)
+        except PluginError as error:
+            raise ConfigError(f"config: backbone_stage: {error}") from None
         self.device = engine.device or torch.device(config["device"])
         self.dtype = precision_dtype(train["precision"])
         self.F = config["horizons"]["future"]
@@ -179,19 +185,21 @@ class Protocol:
             print(message, flush=True)
 
     def _loggers(self) -> list:
-        """Lightning's loggers of ``train.loggers``, writing under ``<run>/logs``."""
+        """Lightning's loggers of ``train.loggers``, writing under ``<run>/logs/<logger>/version_<i>``: each
+        process start its own version (0 first, 1 for the first resume, ...), so a resumed run keeps what the
+        interrupted one logged."""
         from lightning.fabric.loggers import CSVLogger, TensorBoardLogger
 
         made = []
         for name in self.cfg["train"]["loggers"]:
             if name == "tensorboard":
                 try:
-                    made.append(TensorBoardLogger(self.run_dir / "logs", name="tensorboard", version=0))
+                    made.append(TensorBoardLogger(self.run_dir / "logs", name="tensorboard"))
                 except ModuleNotFoundError as error:
                     raise ConfigError(f"config: train.loggers: tensorboard needs the tensorboard or tensorboardX "
                                       f"package ({error}); pip install tensorboardX") from None
             else:
-                made.append(CSVLogger(self.run_dir / "logs", name="csv", version=0))
+                made.append(CSVLogger(self.run_dir / "logs", name="csv"))
         return made
 
     def _check_data_paths(self) -> None:
@@ -336,8 +344,22 @@ class Protocol:
 
         self.fit_stage(name, [view.model], step,
                        lambda e: self._loader(self.train, train["batch_size"], stage_seed(seed, name, e)),
-                       train["epochs"], train["lr"], train["grad_clip"], self.backbone_minfde(view, horizon), seed=seed)
+                       train["epochs"], train["lr"], train["grad_clip"], self.backbone_minfde(view, horizon), seed=seed,
+                       module=view.train_module, prepare=self.backbone_training(view, horizon))
         return view
+
+    def backbone_training(self, view: BackboneView, horizon: int,
+                          prepare: Callable[[], None] | None = None) -> Callable[[], None]:
+        """``prepare`` of a stage that trains ``view``'s backbone at ``horizon``: at a multi-stage backbone's
+        decoder stage what follows the decoder is frozen first (found on a train batch, on every rank),
+        then ``prepare()``."""
+        def run() -> None:
+            if view.at_decoder:
+                batch = next(iter(self._loader(self.train, self.cfg["train"]["batch_size"])))[0]
+                view.freeze_unreached(self.to_device(batch), horizon)
+            if prepare is not None:
+                prepare()
+        return run
 
     def stage_base(self, seed: int, ir: BackboneView) -> BackboneView:
         """The base model ``seed``'s control and models start from: ``ir`` (the IR model), or with
@@ -561,7 +583,8 @@ class Protocol:
                                       reduce=self.engine.reduce())
 
         self.fit_stage(name, [view.model], step, self.finetune_batches(seed), self.cfg["fsn"]["epochs"],
-                       self.finetune_lr(), self.cfg["train"]["grad_clip"], self.backbone_minfde(view, self.F), seed=seed)
+                       self.finetune_lr(), self.cfg["train"]["grad_clip"], self.backbone_minfde(view, self.F), seed=seed,
+                       module=view.train_module, prepare=self.backbone_training(view, self.F))
         return view
 
     def apm_labels(self, labels: dict[str, dict[str, Labels]], score: str) -> dict[str, Labels]:

@@ -215,5 +215,5 @@ class LaKD(Strategy):
         mask = SoftMask(view.model) if options["soft_mask"] else None
         step, after_backward = lakd_step(harness, view, options, mask)
         harness.finetune(f"lakd_s{seed}", seed, [view.model] + ([mask] if mask is not None else []), step,
-                         module=view.model, after_backward=after_backward, updates=options["truncations"])
+                         module=view.train_module, after_backward=after_backward, updates=options["truncations"])
         return backbone_predictor(harness, view)
