@@ -9,6 +9,7 @@ finished INTERACTION run on such a folder writes joint metrics.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -113,7 +114,13 @@ def test_pedestrians_are_agents_of_the_scenes_of_their_recording(recordings):
     for scene, start in zip(result.scenes, kept):
         assert_scene_holds_rows(scene, rows, start)
         assert scene.scored.tolist() == [t == "1" for t in scene.track_ids]  # the car tracked throughout
+        assert scene.extra["group"] == str(vehicles)  # overlapping windows: the bootstrap resamples the recording
     assert {"P1", "P2"} <= set(result.scenes[-1].track_ids)  # window 21..60 holds both pedestrians
+    from fsn_plugin.protocol.evaluate import sample_groups
+
+    alone = [dataclasses.replace(scene, extra={}) for scene in result.scenes[:2]]  # scenes of no recording
+    units = sample_groups(result.scenes + alone).tolist()
+    assert len(set(units[:3])) == 1 and len(set(units)) == 3  # the windows one unit, each other scene its own
     # the command counts them over the split
     assert prepare(reader, reader.files(vehicles.parents[1]), vehicles.parents[2] / "cache", progress=False,
                    log=lambda m: None).line().startswith("9 records read, 3 kept, 6 skipped (no agent to predict: 6)")

@@ -27,6 +27,40 @@ def test_bootstrap_adds_the_spread_between_seeds_and_leaves_out_nan_agents():
     assert agents == 499
 
 
+def test_overlapping_windows_resampled_by_recording_give_the_interval_of_the_recordings():
+    # every recording seen as 4 windows with equal differences (copies): grouped by recording, each resample
+    # is that of the recordings alone (the same draws), so the interval is theirs exactly; taken as
+    # independent rows the copies would narrow it by about sqrt(4)
+    rng = np.random.default_rng(3)
+    recordings = rng.normal(0.2, 1.0, size=(2, 300))
+    windows = np.repeat(recordings, 4, axis=1)
+    groups = np.repeat(np.arange(300) * 7 + 11, 4)  # any ids
+    alone = paired_bootstrap(recordings)
+    grouped = paired_bootstrap(windows, groups=groups)
+    naive = paired_bootstrap(windows)
+    assert grouped[:3] == pytest.approx(alone[:3], abs=1e-12) and grouped[3] == 1200
+    assert (naive[2] - naive[1]) < 0.6 * (grouped[2] - grouped[1])
+    with_nan = windows.copy()
+    with_nan[0, :4] = np.nan  # one recording's windows left out: the rest resampled by recording
+    assert paired_bootstrap(with_nan, groups=groups)[3] == 1196
+
+
+def test_the_gate_and_table_1_intervals_read_the_group_column():
+    columns, meta = _columns(0.1)
+    wide = summarize({**columns, "group": np.arange(200) // 40}, meta)["fsn_minus_control"]["fde_kl"][30]
+    plain = summarize(columns, meta)["fsn_minus_control"]["fde_kl"][30]
+    assert wide["mean"] == pytest.approx(plain["mean"]) and wide["agents"] == plain["agents"] == 100
+    assert plain["low"] == pytest.approx(plain["high"], abs=1e-9)  # a constant offset: no spread at all
+    rows = _columns(0.0)[0]
+    rng = np.random.default_rng(4)  # rows of one group share most of their difference, as overlapping windows do
+    shared = rng.normal(0, 1, 5)[np.arange(200) // 40, None] + rng.normal(0, 0.1, (200, 3))
+    for s in (0, 1):
+        rows[f"minFDE/FSN/fde_kl/s{s}"] = rows[f"minFDE/FSN/fde_kl/s{s}"] + shared
+    one = summarize(rows, meta)["fsn_minus_control"]["fde_kl"][30]
+    five = summarize({**rows, "group": np.arange(200) // 40}, meta)["fsn_minus_control"]["fde_kl"][30]
+    assert five["high"] - five["low"] > 2 * (one["high"] - one["low"])  # 5 units of 20 focal agents each
+
+
 def _columns(offset: float, seeds=(0, 1)) -> tuple[dict, dict]:
     """Two agents per sample, 100 focal agents; FSN's FDE is the control's plus ``offset`` everywhere."""
     rng = np.random.default_rng(0)

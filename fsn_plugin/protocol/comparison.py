@@ -41,7 +41,7 @@ import numpy as np
 
 from fsn_plugin.io import atomic_write_json, atomic_write_text
 from fsn_plugin.protocol.report import _cell, _interval as _interval_text, _pm, gate_headline, gate_markdown
-from fsn_plugin.protocol.summary import _interval, focal_mean, mean_std
+from fsn_plugin.protocol.summary import _interval, focal_mean, groups_of, mean_std
 
 CELL_KEYS = ("minADE", "minFDE", "MR")  # the order LaKD's tables give (K = 6: the best of the modes)
 TOP_CELL_KEYS = ("minADE@1", "minFDE@1", "MR@1")  # K = 1: the most probable mode
@@ -161,12 +161,13 @@ def _difference(columns: dict[str, np.ndarray], strategy: str, seeds: list[int],
         by_length[key] = np.stack([
             np.stack([_column(columns, key, strategy, s, L)[focal] - _column(columns, key, other, p, L)[focal]
                       for s, p in zip(seeds, paired)]) for L in lengths])  # [lengths, S, focal agents, H]
+    groups = groups_of(columns, focal)
     for j, L in enumerate(lengths):
-        out["cells"][str(L)] = {str(h): {key: _json_interval(_interval(by_length[key][j][..., i], seeds))
+        out["cells"][str(L)] = {str(h): {key: _json_interval(_interval(by_length[key][j][..., i], seeds, groups=groups))
                                          for key in DIFF_KEYS} for i, h in enumerate(horizons)}
     for i, h in enumerate(horizons):
         # an agent's mean difference over the lengths; NaN (left out) where it does not count at one of them
-        out["averaged"][str(h)] = {key: _json_interval(_interval(by_length[key][..., i].mean(0), seeds))
+        out["averaged"][str(h)] = {key: _json_interval(_interval(by_length[key][..., i].mean(0), seeds, groups=groups))
                                    for key in DIFF_KEYS}
     return out
 

@@ -8,7 +8,7 @@ interval or figure can be recomputed without retraining.
 """
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fsn_plugin.data.scene import Scene
 from fsn_plugin.io import atomic_write_bytes
 from fsn_plugin.metrics import JOINT_KEYS, agent_errors, scene_errors
 from fsn_plugin.types import Prediction, Target
@@ -40,6 +41,13 @@ class Evaluated:
     predict: Callable[[Any], tuple[list[tuple[Prediction, list[int]]], tuple[Prediction, Tensor] | None]]
 
 
+def sample_groups(scenes: Sequence[Scene]) -> np.ndarray:
+    """[scenes] int: each scene's bootstrap unit. Scenes that share data carry one ``extra["group"]`` (the
+    windows of one INTERACTION recording: its file) and share a unit; any other scene is its own."""
+    keys = [str(scenes[i].extra.get("group", f"scene {i}")) for i in range(len(scenes))]
+    return np.unique(np.asarray(keys), return_inverse=True)[1].astype(np.int64)
+
+
 def _padded(traj: Tensor, steps: int) -> Tensor:
     """[N, K, T, 2] -> [N, K, steps, 2], NaN after T (a prediction does not reach those steps)."""
     if traj.shape[2] >= steps:
@@ -52,7 +60,7 @@ def _padded(traj: Tensor, steps: int) -> Tensor:
 def evaluate(models: list[Evaluated], batches: Iterable[tuple[Any, list[int]]], targets: Callable[[Any], Target],
              horizons: list[int], labels: dict[str, list[Tensor]] | None = None,
              figure: Callable[[str, list[int], Target, Prediction, Tensor], None] | None = None,
-             joint: bool = False) -> dict[str, np.ndarray]:
+             joint: bool = False, groups: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Every model on every batch of a split with futures; returns the columns of :func:`write_columns`.
 
     Args:
@@ -65,6 +73,8 @@ def evaluate(models: list[Evaluated], batches: Iterable[tuple[Any, list[int]]], 
             prediction (the caller keeps the scene figures it wants).
         joint: also keep the ``scene/...`` columns: one row per sample (a scene), the joint metrics of each
             fixed prediction over the sample's scored agents (``Target.eval_mask``), one mode for all.
+        groups: [samples] int, each sample's bootstrap unit (samples that share data share one), kept as the
+            ``group`` (per agent) and ``scene/group`` columns; None: none kept.
     """
     steps = max(horizons)
     column = {h: i for i, h in enumerate(horizons)}
@@ -78,11 +88,15 @@ def evaluate(models: list[Evaluated], batches: Iterable[tuple[Any, list[int]]], 
         gt, valid = target.future[:, :steps], target.valid[:, :steps]
         sizes = torch.bincount(target.scene.cpu(), minlength=len(index))
         keep("sample", np.repeat(np.asarray(index), sizes.numpy()))
+        if groups is not None:
+            keep("group", np.repeat(groups[np.asarray(index)], sizes.numpy()))
         keep("agent", torch.cat([torch.arange(int(n)) for n in sizes]))
         keep("focal", target.eval_mask)
         keep("full_future", target.valid.all(1))
         if joint:
             keep("scene/sample", np.asarray(index))
+            if groups is not None:
+                keep("scene/group", groups[np.asarray(index)])
         for score, per_sample in (labels or {}).items():
             keep(f"label/{score}", torch.cat([per_sample[i] for i in index]))
         for model in models:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fsn_plugin.protocol.summary import _interval, focal_mean, model_columns
+from fsn_plugin.protocol.summary import _interval, focal_mean, groups_of, model_columns
 
 GAIN_SHARE = 0.02
 
@@ -33,7 +33,8 @@ def control_minus_base(columns: dict[str, np.ndarray], control: str, base: str) 
         raise ValueError(f"gate: {base!r} has {len(theirs)} seeds, {control!r} {len(ours)}: not paired")
     diff = (ours - theirs)[:, focal]  # [S, focal agents, H]
     seeds = list(range(len(ours)))
-    return {int(h): _interval(diff[..., i], seeds) for i, h in enumerate(columns["horizons"].tolist())}
+    groups = groups_of(columns, focal)
+    return {int(h): _interval(diff[..., i], seeds, groups=groups) for i, h in enumerate(columns["horizons"].tolist())}
 
 
 def focal_minfde(columns: dict[str, np.ndarray], model: str, horizon: int) -> float:

@@ -26,7 +26,7 @@ from fsn_plugin.config import CONTROL, ConfigError
 from fsn_plugin.nn import APMHead
 from fsn_plugin.plugins import PluginError, get_strategy
 from fsn_plugin.protocol import comparison
-from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, write_columns
+from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, sample_groups, write_columns
 from fsn_plugin.protocol.gate import control_minus_base, focal_minfde, gate
 from fsn_plugin.protocol.training import stage_seed
 from fsn_plugin.strategies.base import Strategy, Trained
@@ -234,7 +234,7 @@ def run_comparison(protocol: Any) -> dict | None:
     @torch.no_grad()
     def work():
         columns = evaluate(rows, protocol.eval_batches(protocol.val, shard=True), harness.orig().targets,
-                           cfg["horizons"]["table"])
+                           cfg["horizons"]["table"], groups=sample_groups(protocol.val.scenes))
         columns = protocol.gathered(columns)
         if protocol.engine.is_main:
             write_columns(path, columns)

@@ -49,7 +49,7 @@ from fsn_plugin.nn import APMHead
 from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager, PluginError, get_score
 from fsn_plugin.progress import progress_bar
 from fsn_plugin.protocol.engine import Engine, default_dtype, precision_dtype
-from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, write_columns
+from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, sample_groups, write_columns
 from fsn_plugin.protocol.frames import RigidFrame, fit_frame, matched_by_distance
 from fsn_plugin.protocol.gate import control_minus_base, focal_minfde, gate
 from fsn_plugin.protocol.harness import run_comparison
@@ -809,7 +809,7 @@ class Protocol:
         collect = self._figure_collector(samples, f"FSN/{main}/s{min(models['variants'][main]['fsn'])}", figures)
         columns = evaluate(self._evaluated(models), self.eval_batches(samples, shard=True), models["ir"].targets,
                            self.eval_horizons, {s: labels[s] for s in self._scores()}, collect,
-                           joint=eval_metrics(self.cfg) == "joint")
+                           joint=eval_metrics(self.cfg) == "joint", groups=sample_groups(samples.scenes))
         columns = self.gathered(columns)
         if self.engine.world > 1:
             figures = [figure for part in self.engine.gather(figures) for figure in part][: self.cfg["output"]["scene_figures"]]

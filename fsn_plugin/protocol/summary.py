@@ -2,7 +2,8 @@
 
 A model evaluated under several seeds has one column per seed (``IR+ft/s0``, ``IR+ft/s1``, ...). Its cell is
 the mean ± standard deviation over seeds of the per-seed metric on the focal agents. The difference of two
-models is read with a paired bootstrap: the same agents (and seeds) are resampled for both. Under joint
+models is read with a paired bootstrap: the same agents (and seeds) are resampled for both, by their
+``group`` (rows that share data, as overlapping windows of one recording do, are resampled together). Under joint
 metrics (``meta["metrics"] == "joint"``) Table 1 and its intervals are also computed from the per-scene
 columns (``scene/<key>/<model>``), the scenes taking the place of the agents.
 """
@@ -43,31 +44,48 @@ def focal_mean(values: np.ndarray, focal: np.ndarray) -> np.ndarray:
                                                                                 np.nan)
 
 
-def paired_bootstrap(diff: np.ndarray, resamples: int = RESAMPLES, level: float = 0.95,
-                     seed: int = 0) -> tuple[float, float, float, int]:
-    """Mean of ``diff`` [S, agents] (paired differences) and its bootstrap interval over agents and seeds.
+def paired_bootstrap(diff: np.ndarray, resamples: int = RESAMPLES, level: float = 0.95, seed: int = 0,
+                     groups: np.ndarray | None = None) -> tuple[float, float, float, int]:
+    """Mean of ``diff`` [S, rows] (paired differences) and its bootstrap interval over units and seeds.
 
-    Each resample draws the agents (or scenes: any unit of the columns) with replacement (the same draw
-    for every seed: the pairing) and the seeds with replacement, and takes the mean difference. Agents
-    with a NaN under any seed are left out.
-    Returns (mean, low, high, agents used); NaNs if no agent is left.
+    Each resample draws the units with replacement (the same draw for every seed: the pairing) and the
+    seeds with replacement, and takes the mean difference over the rows of the drawn units. A unit is a
+    row (an agent or a scene) or, given ``groups`` [rows] (ids), all rows of one id: rows that share data
+    (overlapping windows of one recording) are resampled together, so they do not count as independent.
+    Rows with a NaN under any seed are left out.
+    Returns (mean, low, high, rows used); NaNs if no row is left.
     """
     diff = np.asarray(diff, dtype=np.float64)
-    diff = diff[:, np.isfinite(diff).all(0)]
-    seeds, agents = diff.shape
-    if agents == 0:
+    finite = np.isfinite(diff).all(0)
+    diff = diff[:, finite]
+    seeds, rows = diff.shape
+    if rows == 0:
         return float("nan"), float("nan"), float("nan"), 0
+    codes = np.arange(rows) if groups is None else np.unique(np.asarray(groups)[finite], return_inverse=True)[1]
+    units = int(codes.max()) + 1
+    sums = np.stack([np.bincount(codes, weights=row, minlength=units) for row in diff])  # [S, units]
+    sizes = np.bincount(codes, minlength=units).astype(np.float64)  # [units]
     rng = np.random.default_rng(seed)
     stats = np.empty(resamples)
     for start in range(0, resamples, 250):
         n = min(250, resamples - start)
-        agent_counts = rng.multinomial(agents, np.full(agents, 1 / agents), size=n)  # [n, agents]
+        unit_counts = rng.multinomial(units, np.full(units, 1 / units), size=n)  # [n, units]
         seed_counts = rng.multinomial(seeds, np.full(seeds, 1 / seeds), size=n)  # [n, S]
-        per_seed = diff @ agent_counts.T / agents  # [S, n]
+        per_seed = sums @ unit_counts.T / (unit_counts @ sizes)  # [S, n]
         stats[start:start + n] = (seed_counts * per_seed.T).sum(1) / seeds
     tail = (1 - level) / 2
     low, high = np.quantile(stats, [tail, 1 - tail])
-    return float(diff.mean()), float(low), float(high), agents
+    return float(diff.mean()), float(low), float(high), rows
+
+
+def groups_of(columns: dict[str, np.ndarray], rows: np.ndarray | None = None, scenes: bool = False) -> np.ndarray | None:
+    """The bootstrap unit of each agent row (``scenes``: each scene row) of the columns, ``rows`` of them:
+    its ``group`` id (:func:`~fsn_plugin.protocol.evaluate.evaluate`), or None for columns written
+    without one (every row its own unit)."""
+    name = "scene/group" if scenes else "group"
+    if name not in columns:
+        return None
+    return columns[name] if rows is None else columns[name][rows]
 
 
 def paired(columns: dict[str, np.ndarray], model: str, control: str, key: str = "minFDE") -> tuple[np.ndarray, list]:
@@ -111,9 +129,10 @@ def _fixed(columns: dict[str, np.ndarray], model: str, threshold: float) -> dict
     return out
 
 
-def _interval(diff: np.ndarray, seeds: list, unit: str = "agents") -> dict:
-    """:func:`paired_bootstrap` of ``diff`` [S, units] as a dict; ``unit`` names the count of units used."""
-    mean, low, high, used = paired_bootstrap(diff)
+def _interval(diff: np.ndarray, seeds: list, unit: str = "agents", groups: np.ndarray | None = None) -> dict:
+    """:func:`paired_bootstrap` of ``diff`` [S, rows] (resampled by ``groups``) as a dict; ``unit`` names the
+    count of rows used."""
+    mean, low, high, used = paired_bootstrap(diff, groups=groups)
     return {"mean": mean, "low": low, "high": high, unit: used, "seeds": len(seeds),
             "excludes_zero": bool(low > 0 or high < 0)}
 
@@ -150,7 +169,7 @@ def joint_summary(columns: dict[str, np.ndarray], meta: dict) -> dict:
                  "fsn_minus_control": {}}
     for variant, info in meta["variants"].items():
         fde, seeds = paired(columns, info["model"], meta["control"], "scene/minJointFDE")
-        out["fsn_minus_control"][variant] = {h: _interval(fde[..., i], seeds, "scenes")
+        out["fsn_minus_control"][variant] = {h: _interval(fde[..., i], seeds, "scenes", groups_of(columns, scenes=True))
                                              for i, h in enumerate(columns["horizons"].tolist())}
     return out
 
@@ -175,7 +194,7 @@ def _adaptive(columns: dict[str, np.ndarray], model: str, control: str, labels: 
         diffs.append(np.where(counts, fde - ctrl_fde, np.nan))
     out.update({key: list(mean_std(values)) for key, values in per_seed.items()})
     out["count"] = int((focal & np.isfinite(columns[f"adaptive_minFDE/{model}/s{seeds[0]}"])).sum())
-    out["vs_control_same_horizons"] = _interval(np.stack(diffs)[:, focal], seeds)
+    out["vs_control_same_horizons"] = _interval(np.stack(diffs)[:, focal], seeds, groups=groups_of(columns, focal))
     if labels is not None:
         out["apm"] = _apm(columns, model, seeds, labels)
     return out
@@ -225,7 +244,8 @@ def summarize(columns: dict[str, np.ndarray], meta: dict) -> dict:
         fde, seeds = paired(columns, model, control, "minFDE")
         focal = columns["focal"]
         out["fsn_minus_control"][variant] = {
-            h: _interval(fde[:, focal, i], seeds) for i, h in enumerate(columns["horizons"].tolist())}
+            h: _interval(fde[:, focal, i], seeds, groups=groups_of(columns, focal))
+            for i, h in enumerate(columns["horizons"].tolist())}
         labels = columns.get(f"label/{info['score']}")
         out["table2"][variant] = {"score": info["score"], "kl": info["kl"],
                                   "fixed": _fixed(columns, model, threshold)[meta["future"]],
