@@ -80,10 +80,12 @@ def paired_bootstrap(diff: np.ndarray, resamples: int = RESAMPLES, level: float 
 
 def groups_of(columns: dict[str, np.ndarray], rows: np.ndarray | None = None, scenes: bool = False) -> np.ndarray | None:
     """The bootstrap unit of each agent row (``scenes``: each scene row) of the columns, ``rows`` of them:
-    its ``group`` id (:func:`~fsn_plugin.protocol.evaluate.evaluate`), or None for columns written
-    without one (every row its own unit)."""
+    its ``group`` id (:func:`~fsn_plugin.protocol.evaluate.evaluate`); columns written without one: an
+    agent row's scene (its ``sample``), else None (every row its own unit)."""
     name = "scene/group" if scenes else "group"
     if name not in columns:
+        name = "sample" if not scenes and "sample" in columns else None
+    if name is None:
         return None
     return columns[name] if rows is None else columns[name][rows]
 
