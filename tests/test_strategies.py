@@ -1,6 +1,7 @@
 """Strategies as plugins: a comparison run end to end on generated scenes, a third-party strategy through
 the entry-point group, LaKD's soft-masking and FLN's per-length parameters against direct computations."""
 import json
+import os
 import re
 import sys
 from pathlib import Path
@@ -316,6 +317,54 @@ def test_two_processes_compare_as_one_with_the_doubled_batch(synthetic_data, tmp
     for name, entry in stages[0].items():  # the convergence rule kept the same epoch of every stage
         assert (entry.get("best_epoch"), entry.get("stopped_epoch")) == \
             (stages[1][name].get("best_epoch"), stages[1][name].get("stopped_epoch")), name
+
+
+NEGATIVE_ADAPTER = """
+from fsn_example.plugin import ExampleAdapter
+from fsn_plugin.hookspecs import hookimpl
+
+
+class NegativeExample(ExampleAdapter):
+    \"\"\"The example backbone with its regression loss shifted down by 100: negative, as a Laplace NLL becomes.\"\"\"
+
+    @hookimpl
+    def fsn_loss(self, model, batch, output, index, horizon):
+        terms = super().fsn_loss(model, batch, output, index, horizon)
+        return {**terms, "reg": terms["reg"] - 100.0}
+
+
+@hookimpl
+def fsn_register_adapters(register):
+    register("example_negative", NegativeExample)
+"""
+
+
+def test_soft_masking_on_a_negative_loss_trains_the_same_on_two_processes_as_on_one(synthetic_data, tmp_path,
+                                                                                   monkeypatch):
+    """LaKD's Eq. 8 masks only while L_reg < 0: on a backbone whose loss is negative xi is on at every update,
+    and both its value (from the global regression loss) and the importance it scales (from the gradients)
+    must be those of the global batch for the two ranks to train what one process trains."""
+    from tests.test_engine import finish, launch
+
+    (tmp_path / "negative_example.py").write_text(NEGATIVE_ADAPTER)
+    dist = tmp_path / "negative_example-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: negative-example\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[fsn_plugin]\nnegative = negative_example\n")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    runs = {}
+    for name, args in (("one", ()), ("two", ("-o", "train.batch_size=8", "--devices", "2", "--strategy", "ddp"))):
+        config = comparison_config(synthetic_data, tmp_path / name, strategies=["orig", "lakd"], adapter="example_negative",
+                                   lakd={"gamma": -0.001})  # xi = 0.001 * |L_reg| about 0.1: not clipped at 1
+        finish(launch(config, *args))
+        runs[name] = tmp_path / name / "compare"
+    lakd = json.loads((runs["one"] / "manifest.json").read_text())["stages"]["lakd_s0"]["final"]
+    assert 0.05 < lakd["xi"] < 0.2  # the masking was on, xi = min(gamma * L_reg, 1)
+    with np.load(runs["one"] / "matrix.npz") as a, np.load(runs["two"] / "matrix.npz") as b:
+        compared = [key for key in a.files if key.startswith("minFDE/lakd")]
+        assert compared
+        for key in compared:
+            np.testing.assert_allclose(b[key], a[key], rtol=5e-5, atol=1e-5, err_msg=key)
 
 
 class OneProcessHarness:
