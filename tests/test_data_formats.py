@@ -538,6 +538,7 @@ def test_interaction_bad_track_file_is_named_or_skipped_and_counted(interaction_
     summary = prepare(reader, [good, bad], tmp_path / "cache", lenient=True, progress=False, log=lambda m: None)
     assert summary.kept == 7 and dict(summary.skipped) == {reason: 1}  # 7 windows of 40 frames in 1..100
     assert len(SceneCache(tmp_path / "cache")) == 7
+    assert capsys.readouterr().err.strip().startswith(f"skipped 1 record of {bad}: {reason} (first: ")  # one per file
     command = ["data", "prepare", "--format", "interaction", "--input", str(good.parents[1]), "--map-dir",
                str(reader.map_dir), "--out", str(tmp_path / "cli-cache"), "--quiet"]
     assert main(command) == 2  # strict at the command line: one line, exit code 2

@@ -164,7 +164,7 @@ PEDESTRIAN_DAMAGE = [
 
 @pytest.mark.parametrize("edit, reason, where", PEDESTRIAN_DAMAGE)
 def test_a_bad_pedestrian_file_is_a_one_line_error_naming_it_or_skipped_and_counted(recordings, tmp_path, edit, reason,
-                                                                                      where):
+                                                                                      where, capsys):
     vehicles, reader = recordings
     pedestrians = vehicles.with_name("pedestrian_tracks_000.csv")
     pedestrians.write_text("\n".join(edit(pedestrians.read_text().splitlines())) + "\n")
@@ -179,9 +179,28 @@ def test_a_bad_pedestrian_file_is_a_one_line_error_naming_it_or_skipped_and_coun
     assert summary.kept == 3 and dict(summary.skipped) == {reason: 1}
     # the skipped record names its file: in the log, the summary and the cache's index
     assert summary.by_file == [[str(pedestrians), reason, 1, where]]
-    assert f"  skipped 1 record of {pedestrians}: {reason} (first: {where})" in logged
+    assert capsys.readouterr().err.splitlines() == [f"  skipped 1 record of {pedestrians}: {reason} (first: {where})"]
     index = json.loads((tmp_path / "cache" / "index.json").read_text())
     assert index["summary"]["skipped_by_file"] == summary.by_file
+
+
+def test_each_recording_is_a_pack_prepared_in_parallel_and_resumed_file_by_file(recordings, tmp_path):
+    vehicles, reader = recordings
+    for k in (1, 2):  # three recordings
+        shutil.copy(vehicles, vehicles.with_name(f"vehicle_tracks_00{k}.csv"))
+        shutil.copy(vehicles.with_name("pedestrian_tracks_000.csv"), vehicles.with_name(f"pedestrian_tracks_00{k}.csv"))
+    files, quiet = reader.files(vehicles.parents[1]), {"progress": False, "log": lambda m: None}
+    one = prepare(reader, files, tmp_path / "one", **quiet)
+    two = prepare(reader, files, tmp_path / "two", workers=2, **quiet)
+    packs = json.loads((tmp_path / "two" / "index.json").read_text())["packs"]
+    assert len(packs) == 3 and [p["scenes"] for p in packs] == [3, 3, 3] and (one.kept, two.kept) == (9, 9)
+    a, b = SceneCache(tmp_path / "one"), SceneCache(tmp_path / "two")
+    assert [s.scene_id for s in a] == [s.scene_id for s in b]
+    assert all(np.array_equal(x.positions, y.positions, equal_nan=True) for x, y in zip(a, b))
+    shutil.rmtree(tmp_path / "two" / packs[1]["name"])  # a prepare killed before the second recording's pack
+    (tmp_path / "two" / "index.json").unlink()
+    again = prepare(reader, files, tmp_path / "two", workers=2, **quiet)
+    assert again.cached == 2 and again.kept == 9  # only the missing recording was read again
 
 
 def test_a_pedestrian_file_without_its_vehicle_file(recordings, tmp_path, capsys):

@@ -1,6 +1,9 @@
 """The scene cache: columnar packs of scenes, written atomically, memory-mapped for loading.
 
-``prepare`` reads the input files with a reader (:func:`make_reader`) in chunks of ``pack_files`` files.
+``prepare`` reads the input files with a reader (:func:`make_reader`) in chunks of ``pack_files`` files
+(default: the reader's ``files_per_pack``, else :data:`PACK_FILES`; INTERACTION's is 1, a recording or case
+file holding hundreds of scenes, so memory stays bounded, workers share the files and a resumed prepare
+redoes only the files not yet packed).
 Each chunk becomes one *pack*: a folder holding, for every scene field, the field's values of all its
 scenes concatenated (``<field>.npy``) and where each scene's part lies (``<field>.meta.npy``). A pack
 is written under a temporary name and renamed into place, so a crash leaves no half-written entry,
@@ -241,8 +244,10 @@ def _worker_start(lock_fd: int, parent: int) -> None:
 
 
 def prepare(reader: Any, files: list[Path], cache_dir: str | Path, *, workers: int = 1, lenient: bool = False,
-            progress: bool = True, log: Callable[[str], None] = print, pack_files: int = PACK_FILES) -> Summary:
-    """Fill ``cache_dir`` with the scenes of ``files``; return the summary (also printed through ``log``)."""
+            progress: bool = True, log: Callable[[str], None] = print, pack_files: int | None = None) -> Summary:
+    """Fill ``cache_dir`` with the scenes of ``files``; return the summary (printed through ``log``; one
+    line per input file with skipped records on stderr)."""
+    pack_files = pack_files or getattr(reader, "files_per_pack", PACK_FILES)
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
     lock = _lock(cache_dir, log)
@@ -254,7 +259,8 @@ def prepare(reader: Any, files: list[Path], cache_dir: str | Path, *, workers: i
     log(f"{cache_dir}: {summary.line()}")
     for file, reason, records, detail in summary.by_file:
         if reason != "no agent to predict":  # the windows a recording has no one to score in are not bad input
-            log(f"  skipped {records} record{'s' * (records != 1)} of {file}: {reason} (first: {detail})")
+            print(f"  skipped {records} record{'s' * (records != 1)} of {file}: {reason} (first: {detail})",
+                  file=sys.stderr)
     return summary
 
 

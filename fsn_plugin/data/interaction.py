@@ -183,6 +183,8 @@ class InteractionReader:
     dataset = "interaction"
     NUM_FUTURE = 30  # future steps of a scene with a future (the default num_future)
 
+    files_per_pack = 1  # a recording (or case file) holds hundreds of scenes: a cache pack each
+
     def __init__(self, map_dir: str | Path, radius_m: float = 50.0, num_observed: int = 10,
                  num_future: int = NUM_FUTURE, window_stride: int = 10, location: str | None = None) -> None:
         self.map_dir, self.radius_m = Path(map_dir), radius_m
