@@ -18,7 +18,7 @@ same functions: :func:`fsn_plugin.protocol.summary.focal_mean`, ``mean_std``):
   evaluated lengths of the per-length metric, then [mean, std] over seeds;
 - differences against the strategy's equal-compute ``control`` and against ``reference``: at every cell and
   for the averaged column, the mean paired difference of minFDE and minADE with its paired bootstrap 95%
-  interval over agents and seeds (:func:`fsn_plugin.protocol.summary.paired_bootstrap` through
+  interval over scenes (a recording's windows together) and seeds (:func:`fsn_plugin.protocol.summary.paired_bootstrap` through
   ``summary._interval``). Seed s of the strategy is paired with seed s of the other model where it has it,
   else with its first seed (the ``pairing`` entry records which); only focal agents finite under both models
   (and, for the averaged column, at every length) enter. The averaged difference is the mean over agents of
@@ -353,7 +353,8 @@ def comparison_markdown(summary: dict) -> str:
         parts += [*(f"- **{name}**: {text}" for name, text in notes.items()), ""]
     parts += ["## Differences", "",
               "Mean paired difference (m; negative: the strategy is better) with its paired bootstrap 95% "
-              "interval over agents and seeds, * where it excludes 0. A strategy's seed s is paired with the "
+              "interval over scenes (a recording's windows together) and seeds, * where it excludes 0. A strategy's "
+              "seed s is paired with the "
               "other's seed s where it has it, else with its first seed (last column).", ""]
     for which in ("vs_control", "vs_reference"):
         table = _differences_table(summary, which)

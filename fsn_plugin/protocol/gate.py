@@ -4,7 +4,7 @@ A comparison between models that are still improving measures training length, n
 therefore reads its equal-compute control against its base: IR+ft (the IR model fine-tuned further with its
 own loss) against IR in the paper's protocol, ``orig+ft`` against ``orig`` in a comparison run. The base
 has **not converged** when the control still beats it: the paired 95% interval of ``control − base``
-(minFDE at F on the reported split's focal agents, over agents and seeds) lies below 0 *and* the gain is
+(minFDE at F on the reported split's focal agents, over scenes and seeds) lies below 0 *and* the gain is
 more than :data:`GAIN_SHARE` of the base's minFDE at F; or when the base stage kept epoch 0 (it never
 improved on its initialisation, so its control cannot either). Then the page's first line says so and its reading
 makes no claim about methods.

@@ -238,7 +238,7 @@ def metrics_rows(results: dict) -> list[list]:
 def _header(results: dict, joint: bool = False) -> str:
     """The line above a table; ``joint``: Table 1's under joint metrics (cells and intervals per scene)."""
     meta = results["meta"]
-    cells, units = ("cells minFDE / minADE / MR in m", "agents") if not joint else (
+    cells, units = ("cells minFDE / minADE / MR in m", "scenes (a recording's windows together)") if not joint else (
         "cells minJointADE / minJointFDE (m) / CCR of each scene's scored agents under one mode for all (CCR: the "
         "share of modes in which two of them collide; scenes with two or more)", "scenes")
     return (f"split `{meta['split']}`; labels from {meta['labels_source'].upper()} predictions; "
