@@ -378,16 +378,45 @@ def test_fsn_eval_test_predictions_of_scenes_with_several_scored_agents_are_in_t
         assert (tracks >= 0).all() and np.abs(np.where(valid[..., None], mapped - history, 0)).max() < 1e-3
     # the challenge's submission file: one row per scored agent and frame up to its chosen horizon
     key = "FSN/frechet_kl/s0"
-    with (run / "eval-testsplit" / "submission_frechet_kl_s0.csv").open() as handle:
-        rows = list(csv.DictReader(handle))
-    assert list(rows[0])[:9] == ["case_id", "track_id", "frame_id", "timestamp_ms", "agent_type", "track_to_predict",
-                                 "interesting_agent", "x1", "y1"] and "y6" in rows[0]
+    files = sorted((run / "eval-testsplit" / "submission_frechet_kl_s0").glob("*_sub.csv"))
+    assert [f.name for f in files] == sorted(f"{path.stem[: -len('_val')]}_sub.csv" for path in (data / "val").glob("*.csv"))
+    rows = {f.name[: -len("_sub.csv")]: list(csv.DictReader(f.open())) for f in files}
+    first_file = rows[scenes[int(predictions["sample"][np.flatnonzero(predictions["focal"])[0]])].city]
+    assert list(first_file[0])[:9] == ["case_id", "track_id", "frame_id", "timestamp_ms", "agent_type", "track_to_predict",
+                                       "interesting_agent", "x1", "y1"] and "y6" in first_file[0]
     scored = np.flatnonzero(predictions["focal"])
-    assert len(rows) == int(predictions[f"chosen/{key}"][scored].sum())
-    first = rows[0]
+    assert sum(map(len, rows.values())) == int(predictions[f"chosen/{key}"][scored].sum())
+    first = first_file[0]
     row = scored[0]
     scene = scenes[int(predictions["sample"][row])]
-    assert first["case_id"] == scene.scene_id and first["track_id"] == scene.track_ids[predictions["track"][row]]
+    assert scene.scene_id == f"{scene.city}_{first['case_id']}"  # the case file's own case id
+    assert first["track_id"] == scene.track_ids[predictions["track"][row]]
     assert int(first["frame_id"]) == round(scene.timestamps[scene.num_observed - 1] * 10) + 1
     assert int(first["timestamp_ms"]) == 100 * int(first["frame_id"]) and first["track_to_predict"] == "1"
     assert float(first["x2"]) == pytest.approx(float(predictions[f"traj/{key}"][row, 1, 0, 0]), abs=1e-3)
+
+
+def test_a_submission_of_the_val_split_read_back_against_its_ground_truth(finished_interaction_run):
+    """The submission files alone, joined with the val case files' rows by (scenario, case, track, frame), give
+    every scored agent's best-mode error at its last predicted frame: the run's adaptive minFDE on val."""
+    run, data = finished_interaction_run
+    assert main(["eval", str(run), "--data", str(data / "val"), "--map-dir", str(data / "maps"), "--format",
+                 "interaction", "--name", "roundtrip", "--test", "--quiet"]) == 0
+    truth = {}
+    for path in (data / "val").glob("*_val.csv"):
+        for r in csv.DictReader(path.open()):
+            truth[(path.stem[: -len("_val")], str(int(float(r["case_id"]))), r["track_id"], int(r["frame_id"]))] = \
+                (float(r["x"]), float(r["y"]))
+    last: dict = {}
+    for path in (run / "eval-roundtrip" / "submission_frechet_kl_s0").glob("*_sub.csv"):
+        for r in csv.DictReader(path.open()):
+            agent = (path.name[: -len("_sub.csv")], r["case_id"], r["track_id"])
+            if agent not in last or int(r["frame_id"]) > int(last[agent]["frame_id"]):
+                last[agent] = r
+    errors = sorted(min(np.hypot(float(r[f"x{m}"]) - truth[(*agent, int(r["frame_id"]))][0],
+                                 float(r[f"y{m}"]) - truth[(*agent, int(r["frame_id"]))][1]) for m in range(1, 7))
+                    for agent, r in last.items())
+    columns = np.load(run / "per_agent.npz")
+    expected = np.sort(columns["adaptive_minFDE/FSN/frechet_kl/s0"][columns["focal"]])
+    assert len(errors) == len(expected) > 10
+    np.testing.assert_allclose(errors, expected, atol=2e-3)

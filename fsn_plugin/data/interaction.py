@@ -392,6 +392,7 @@ class InteractionReader:
                 scene = self._scene(path, f"{location}_{case}", location, table, first, span, override, lanes, index)
                 if not scene.scored.any():
                     raise DataError(path, "no agent to predict", f"case {case}")
+                scene.extra["case_id"] = case  # the file's own id, for a challenge submission
                 result.scenes.append(scene)
             except DataError as error:
                 if not lenient:
