@@ -114,7 +114,7 @@ def test_pedestrians_are_agents_of_the_scenes_of_their_recording(recordings):
     for scene, start in zip(result.scenes, kept):
         assert_scene_holds_rows(scene, rows, start)
         assert scene.scored.tolist() == [t == "1" for t in scene.track_ids]  # the car tracked throughout
-        assert scene.extra["group"] == str(vehicles)  # overlapping windows: the bootstrap resamples the recording
+        assert scene.extra["group"] == f"{LOCATION}/{vehicles.name}"  # overlapping windows: one unit
     assert {"P1", "P2"} <= set(result.scenes[-1].track_ids)  # window 21..60 holds both pedestrians
     from fsn_plugin.protocol.evaluate import sample_groups
 
@@ -201,6 +201,25 @@ def test_each_recording_is_a_pack_prepared_in_parallel_and_resumed_file_by_file(
     (tmp_path / "two" / "index.json").unlink()
     again = prepare(reader, files, tmp_path / "two", workers=2, **quiet)
     assert again.cached == 2 and again.kept == 9  # only the missing recording was read again
+
+
+def test_the_dev_split_holds_out_whole_recordings(recordings, tmp_path):
+    # overlapping windows of one recording in train and dev would leak the dev scenes into training
+    from types import SimpleNamespace
+
+    from fsn_plugin.protocol.runner import Protocol
+
+    vehicles, reader = recordings
+    for k in range(1, 8):
+        shutil.copy(vehicles, vehicles.with_name(f"vehicle_tracks_00{k}.csv"))
+    prepare(reader, reader.files(vehicles.parents[1]), tmp_path / "cache", progress=False, log=lambda m: None)
+    cache = SceneCache(tmp_path / "cache")
+    held = Protocol._carve(SimpleNamespace(cfg={"converge": {"dev_fraction": 0.3}}), cache)
+    by_recording: dict = {}
+    for i in range(len(cache)):
+        by_recording.setdefault(cache[i].extra["group"], set()).add(bool(held[i]))
+    assert len(by_recording) == 8 and all(len(flags) == 1 for flags in by_recording.values())
+    assert 0 < held.sum() < len(cache)
 
 
 def test_a_pedestrian_file_without_its_vehicle_file(recordings, tmp_path, capsys):

@@ -416,7 +416,8 @@ class InteractionReader:
             scene = self._scene(path, f"{location}_{path.stem}_{start}", location, part, start, length, None, lanes,
                                 index)
             if scene.scored.any():
-                scene.extra["group"] = str(path)  # the windows overlap: the bootstrap resamples the recording
+                # the windows overlap: the dev split and the bootstrap take the recording whole
+                scene.extra["group"] = f"{location}/{path.name}"
                 result.scenes.append(scene)
             else:
                 result.skipped.append(DataError(path, "no agent to predict", f"window from frame {start}"))

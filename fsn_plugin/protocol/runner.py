@@ -101,7 +101,8 @@ def train_folders(config: dict) -> list[str]:
 def dev_scenes(scene_ids: list[str], fraction: float) -> np.ndarray:
     """[scenes] bool: the scenes of the dev split, those whose id hashes (the first 8 bytes of SHA-256 of
     ``dev/<id>``) below ``fraction`` of the range: about that share of any set of scenes, the same for every
-    seed, run and machine."""
+    seed, run and machine. Scenes that share data pass their group as the id (the windows of a recording:
+    held out or trained on together)."""
     return np.array([int.from_bytes(hashlib.sha256(f"dev/{sid}".encode()).digest()[:8], "big") < fraction * 2 ** 64
                      for sid in scene_ids], dtype=bool)
 
@@ -318,7 +319,11 @@ class Protocol:
     def _carve(self, scenes: SceneCache) -> np.ndarray:
         """[scenes] bool: the train cache's scenes of the dev split (:func:`dev_scenes`)."""
         fraction = self.cfg["converge"]["dev_fraction"]
-        held = dev_scenes([scenes[i].scene_id for i in range(len(scenes))], fraction)
+        keys = []
+        for i in range(len(scenes)):
+            scene = scenes[i]
+            keys.append(str(scene.extra.get("group", scene.scene_id)))
+        held = dev_scenes(keys, fraction)
         if not held.any() or held.all():
             raise ConfigError(f"config: converge.dev_fraction {fraction} carves {int(held.sum())} of the "
                               f"{len(scenes)} train scenes into the dev split: both parts need scenes (more train "
