@@ -68,6 +68,14 @@ def freeze_unreached(module: nn.Module, losses: Iterable[Callable[[], Tensor]]) 
     return frozen
 
 
+def adapter_spec(manager: AdapterManager, model: nn.Module) -> AdapterSpec:
+    """The adapter's ``fsn_spec`` of ``model``, checked to be an :class:`AdapterSpec`."""
+    spec = manager.hook.fsn_spec(model=model)
+    if not isinstance(spec, AdapterSpec):
+        raise PluginError(f"fsn_spec: must return an AdapterSpec, got {type(spec).__name__}")
+    return spec
+
+
 def stage_of(spec: AdapterSpec, stage: str | None, adapter: str) -> str | None:
     """The stage a view reads its rows from: ``stage`` checked against ``spec.stages`` (None: the first,
     or None for a one-stage backbone)."""
@@ -105,9 +113,7 @@ class BackboneView:
     def __init__(self, model: nn.Module, adapter: str | Any | AdapterManager) -> None:
         self.model = model
         self.manager = adapter if isinstance(adapter, AdapterManager) else AdapterManager(adapter)
-        self.spec: AdapterSpec = self.manager.hook.fsn_spec(model=model)
-        if not isinstance(self.spec, AdapterSpec):
-            raise PluginError(f"fsn_spec: must return an AdapterSpec, got {type(self.spec).__name__}")
+        self.spec = adapter_spec(self.manager, model)
         self.latent_module = submodule(model, self.spec.latent_path, "latent_path")
         self.decoder = submodule(model, self.spec.decoder_path, "decoder_path")
         if not self.spec.agent_separable and not self.manager.hook.fsn_select_output.get_hookimpls():
@@ -121,6 +127,10 @@ class BackboneView:
         self.train_module: nn.Module = DecoderRun(self) if self.at_decoder else model
         """What a training step runs (and a DDP wrapper wraps): the backbone, or at the decoder's stage its
         :class:`DecoderRun`."""
+
+    def __reduce__(self):
+        # a copy (deepcopy, pickle) views the copied backbone, its own capture hooks installed on the copy
+        return BackboneView, (self.model, self.manager)
 
     def attach(self) -> None:
         """Install the capture hooks (done on construction; again after :meth:`remove`)."""

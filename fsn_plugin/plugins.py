@@ -160,7 +160,7 @@ class AdapterManager:
     stage its rows are read from (``stage``: one of ``AdapterSpec.stages``; None: the first, if any)."""
 
     def __init__(self, adapter: str | Any, required: tuple[str, ...] = RETROFIT_HOOKS, stage: str | None = None) -> None:
-        self.stage = stage
+        self.stage, self.required, self.source = stage, tuple(required), adapter
         self.adapter = get_adapter(adapter)
         self.name = adapter if isinstance(adapter, str) else type(adapter).__name__
         self.manager = _new_manager()
@@ -176,3 +176,8 @@ class AdapterManager:
         missing = [hook for hook in hooks if not getattr(self.hook, hook).get_hookimpls()]
         if missing:
             raise PluginError(f"adapter {self.name!r} is missing required hooks: {', '.join(missing)}")
+        self.required = tuple(dict.fromkeys(self.required + tuple(hooks)))
+
+    def __reduce__(self):
+        # pluggy's manager holds module objects: a copy (deepcopy, pickle) is a new manager of the same adapter
+        return AdapterManager, (self.source, self.required, self.stage)

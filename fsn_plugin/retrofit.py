@@ -18,10 +18,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from fsn_plugin.backbone import BackboneView, freeze_unreached
+from fsn_plugin.backbone import BackboneView, adapter_spec, freeze_unreached
 from fsn_plugin.capture import Recording
 from fsn_plugin.nn import APMHead, DynamicDecoderBank, RoutedGroup
 from fsn_plugin.objective import fsn_losses
+from fsn_plugin.plugins import AdapterManager
 from fsn_plugin.types import DecoderCall, Prediction
 
 MODES = ("predict", "loss")
@@ -64,14 +65,15 @@ class FlexiSteps(nn.Module):
     def __init__(self, model: nn.Module, adapter: str | Any, horizons: Iterable[int],
                  bank_horizons: Iterable[int] | None = None, apm_hidden: int | None = None) -> None:
         super().__init__()
-        view = BackboneView(model, adapter)
-        spec = view.spec
+        manager = adapter if isinstance(adapter, AdapterManager) else AdapterManager(adapter)
+        steps = adapter_spec(manager, model).future_steps
         horizons = tuple(sorted(horizons))
         bank_horizons = tuple(sorted(bank_horizons)) if bank_horizons is not None else horizons
         for name, values in (("horizons", horizons), ("bank_horizons", bank_horizons)):
-            if not values or values[0] < 1 or values[-1] > spec.future_steps:
-                view.remove()
-                raise ValueError(f"{name}: {values} must lie in 1..{spec.future_steps}, the backbone's horizon")
+            if not values or values[0] < 1 or values[-1] > steps:  # checked before any hook is attached
+                raise ValueError(f"{name}: {values} must lie in 1..{steps}, the backbone's horizon")
+        view = BackboneView(model, manager)
+        spec = view.spec
         self.backbone, self.spec = view, spec  # plain attributes: the backbone is referenced, not owned
         self.apm = APMHead(spec.latent_dim, horizons, hidden=apm_hidden)
         self.bank = DynamicDecoderBank(view.build_decoder, bank_horizons, spec.feature_path, view.kl_features)
@@ -167,6 +169,7 @@ class FSNModel(nn.Module):
         super().__init__()
         self.backbone = backbone
         self.fsn = flexisteps
+        self._grad_flags: list | None = None
 
     def forward(self, batch: Any, horizon: int | Tensor | None = None, *, labels: Tensor | None = None,
                 mode: str = "predict", **loss_options) -> FSNOutput | dict[str, Tensor]:
@@ -191,6 +194,8 @@ class FSNModel(nn.Module):
         the micro-batches of a step) probe several batches, a parameter reached by any stays trainable.
         Gradients are left as they were.
         """
+        if self._grad_flags is None:  # what remove() restores
+            self._grad_flags = [(p, p.requires_grad) for p in self.parameters()]
         self.fsn.backbone.decoder.requires_grad_(False)
         self.fsn.apm.requires_grad_(train_apm)
         probes = list(probes) + ([(batch, labels)] if batch is not None else [])
@@ -205,8 +210,18 @@ class FSNModel(nn.Module):
         return self(batch, labels=labels, mode="loss", **options)
 
     def remove(self) -> None:
-        """Take FSN's hooks off the backbone (:meth:`FlexiSteps.remove`)."""
+        """Take FSN's hooks off the backbone (:meth:`FlexiSteps.remove`) and give every parameter back the
+        ``requires_grad`` it had before :meth:`prepare_training`."""
+        for parameter, flag in self._grad_flags or ():
+            parameter.requires_grad_(flag)
+        self._grad_flags = None
         self.fsn.remove()
+
+    def __enter__(self) -> FSNModel:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.remove()
 
 
 def retrofit(model: nn.Module, adapter: str | Any, horizons: Iterable[int] = range(5, 31),

@@ -71,8 +71,23 @@ def test_an_adapter_class_instead_of_an_instance_is_a_one_line_error(example_mod
 
 
 def test_retrofit_rejects_horizons_beyond_the_backbone(example_model):
+    from fsn_plugin.capture import hook_count
+
     with pytest.raises(ValueError, match=r"horizons: \(5, 40\) must lie in 1..30"):
         retrofit(example_model, "example", (5, 40))
+    assert all(hook_count(module) == 0 for module in example_model.modules())  # refused before any hook went on
+
+
+def test_remove_gives_back_every_flag_prepare_training_changed(example_model, example_batch):
+    example_model.decoder.hidden.requires_grad_(False)  # the user's own freeze stays as it was
+    before = {name: p.requires_grad for name, p in example_model.named_parameters()}
+    assert not all(before.values())
+    with retrofit(example_model, "example", HORIZONS) as fsn:
+        fsn.prepare_training(batch=example_batch, labels=labels_for(example_batch), route="label", lambda_kl=0.5)
+        assert not all(p.requires_grad for p in example_model.decoder.parameters())
+        assert not any(p.requires_grad for p in fsn.fsn.apm.parameters())
+    assert {name: p.requires_grad for name, p in example_model.named_parameters()} == before
+    assert all(p.requires_grad for p in fsn.fsn.apm.parameters())
 
 
 @pytest.mark.parametrize("route", ["all", "label", "apm"])
@@ -211,3 +226,51 @@ def test_ranks_freeze_only_what_no_rank_reached(tmp_path):
     for rank in (0, 1):
         assert torch.load(tmp_path / f"reached.{rank}", weights_only=True).tolist() == [True, False, True]
     assert reached_on_any_rank(torch.tensor([True, False])).tolist() == [True, False]  # one process: its own
+
+
+SMALL_MODELS = {"example": {"dim": 16, "heads": 2}, "hivt": {"embed_dim": 16},
+                "hpnet": {"hidden_dim": 16, "num_heads": 2, "num_attn_layers": 1, "num_hops": 2, "max_agents": 6}}
+
+
+def _retrofitted(name: str, real_data, example_batch):
+    """A small bundled backbone with FSN on it (warm-started bank) and a batch it takes."""
+    from conftest import read_av1
+
+    from fsn_plugin.plugins import AdapterManager
+
+    torch.manual_seed(0)
+    if name == "example_two_stage":
+        from fsn_example.two_stage import TwoStageNet
+
+        model, batch = TwoStageNet(dim=32).eval(), example_batch
+    else:
+        manager = AdapterManager(name)
+        options = {**manager.hook.fsn_model_options(), **SMALL_MODELS[name], "future_steps": 30}
+        model = manager.hook.fsn_build_model(options=options, horizon=30).eval()
+        batch = manager.hook.fsn_collate(samples=[manager.hook.fsn_transform(scene=scene, options=options)
+                                                  for scene in read_av1(real_data, "train", 2)])
+    fsn = retrofit(model, name, [10, 20, 30]).eval()
+    fsn.fsn.warm_start_bank()
+    return fsn, batch
+
+
+@pytest.mark.parametrize("name", ["example", "example_two_stage", "hivt", "hpnet"])
+def test_deepcopy_and_pickle_of_an_fsn_model_capture_their_own_backbone(name, real_data, example_batch):
+    import copy
+    import pickle
+
+    fsn, batch = _retrofitted(name, real_data, example_batch)
+
+    def predict(model):
+        with torch.no_grad():
+            return model(batch.clone() if hasattr(batch, "clone") else batch, horizon=20).prediction.traj
+
+    before = predict(fsn)
+    for twin in (copy.deepcopy(fsn), pickle.loads(pickle.dumps(fsn))):
+        torch.testing.assert_close(predict(twin), before, equal_nan=True)
+        assert twin.fsn.backbone.model is twin.backbone and twin.backbone is not fsn.backbone
+        with torch.no_grad():  # the copy's backbone, not the original's, feeds the copy's bank
+            for parameter in twin.backbone.parameters():
+                parameter.add_(0.05 * torch.randn_like(parameter))
+        assert not torch.allclose(predict(twin), before, atol=1e-4, equal_nan=True)
+        torch.testing.assert_close(predict(fsn), before, equal_nan=True)

@@ -1,4 +1,6 @@
-"""``fsn bench data``: Argoverse 1 preprocessing and cached loading on the shared sample, side by side.
+"""``fsn bench data``: Argoverse 1 preprocessing and cached loading on the shared sample, side by side, and
+INTERACTION recordings (the project's generator writes the dataset's layout) packed as one pack against
+one pack per recording.
 
 Preprocessing is the reader (CSV, city-map lane query) plus writing the cache; loading is reading every
 scene back from the cache (after one ``np.load`` has paid the process's one-time cost of numpy's
@@ -27,6 +29,46 @@ began = time.perf_counter()
 prepare(reader, files, sys.argv[4], workers=int(sys.argv[5]), progress=False, log=lambda m: None)
 print(json.dumps({"seconds": time.perf_counter() - began}))
 """
+
+
+_PREPARE_INTERACTION = """
+import json, sys, time
+from fsn_plugin.data.cache import make_reader, prepare
+reader = make_reader("interaction", map_dir=sys.argv[1])
+files = reader.files(sys.argv[2])
+began = time.perf_counter()
+summary = prepare(reader, files, sys.argv[3], workers=int(sys.argv[4]), progress=False, log=lambda m: None,
+                  pack_files=int(sys.argv[5]) or None)
+print(json.dumps({"seconds": time.perf_counter() - began, "windows": summary.kept, "files": len(files)}))
+"""
+REAL_INTERACTION_WINDOWS = 44_107  # the issue's count of windows over the dataset's 167 recordings
+
+
+def bench_interaction_prepare(quick: bool = False) -> str:
+    """INTERACTION recordings prepared as one pack (every file) against a pack per file, 1 and 2 workers."""
+    from fsn_plugin.data.synthetic_interaction import generate_interaction_dataset
+
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "interaction"
+        generate_interaction_dataset(data, num_train=120 if quick else 600, num_val=0, seed=0, workers=1)
+        runs = []
+        for label, workers, pack_files in (("one pack of every file", 1, 10 ** 6), ("a pack per file", 1, 0),
+                                           ("a pack per file", 2, 0)):
+            command = [sys.executable, "-c", _PREPARE_INTERACTION, str(data / "maps"), str(data / "recorded_trackfiles"),
+                       str(Path(tmp) / f"cache{len(runs)}"), str(workers), str(pack_files)]
+            stdout, pss, rss = run_with_tree_memory(command)
+            runs.append((label, workers, json.loads(stdout.strip().splitlines()[-1]) | {"pss": pss, "rss": rss}))
+    lines = ["| INTERACTION recordings | workers | files | windows | seconds | peak memory, PSS (RSS sum) (MB) |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {label} | {w} | {r['files']} | {r['windows']} | {r['seconds']:.1f} | {r['pss']:.0f} ({r['rss']:.0f}) |"
+              for label, w, r in runs]
+    whole, per_file = runs[0][2], runs[1][2]
+    per_window = max(whole["pss"] - per_file["pss"], 0.0) / whole["windows"]
+    lines += ["", f"one pack holds every window in memory until it is written: {per_window * 1000:.0f} kB per window "
+              f"over the per-file peak, so the dataset's {REAL_INTERACTION_WINDOWS:,} windows in one pack would add "
+              f"about {per_window * REAL_INTERACTION_WINDOWS / 1000:.1f} GB; a pack per file stays at its largest "
+              "recording's, whatever the number of files"]
+    return "\n".join(lines)
 
 
 def _prepare_in_process(maps: Path, folder: Path, count: int, out: Path, workers: int) -> dict:
@@ -78,4 +120,4 @@ def bench_data(quick: bool = False) -> str:
               f"{AV1_TRAIN_SEQUENCES / two / 60:.1f} min (goal < 30 min)",
               "peak memory (PSS of the process tree) of preprocessing with 1 worker: "
               + ", ".join(f"{n} sequences {mb:.0f} MB" for n, mb in peaks.items())]
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n\n" + bench_interaction_prepare(quick)
