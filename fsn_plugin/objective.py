@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from fsn_plugin.backbone import term_counts
+from fsn_plugin.fsn_config import ROUTES
 from fsn_plugin.horizons import horizon_index
 from fsn_plugin.nn import RoutedGroup, kl_distillation
 from fsn_plugin.types import DecoderCall
@@ -22,7 +23,6 @@ from fsn_plugin.types import DecoderCall
 if TYPE_CHECKING:
     from fsn_plugin.retrofit import FlexiSteps
 
-ROUTES = ("all", "label", "apm")
 Reduce = Callable[[Tensor], Tensor]
 
 

@@ -11,8 +11,10 @@ Training goes through ``forward`` (``mode="loss"``), so a DDP wrapper all-reduce
 """
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -20,6 +22,8 @@ from torch import Tensor, nn
 
 from fsn_plugin.backbone import BackboneView, adapter_spec, freeze_unreached
 from fsn_plugin.capture import Recording
+from fsn_plugin.fsn_config import FSNConfig
+from fsn_plugin.io import CheckpointError, atomic_torch_save, atomic_write_json, load_checkpoint
 from fsn_plugin.nn import APMHead, DynamicDecoderBank, RoutedGroup
 from fsn_plugin.objective import fsn_losses
 from fsn_plugin.plugins import AdapterManager
@@ -45,6 +49,10 @@ class FSNOutput:
     groups: list[RoutedGroup]
     latent: Tensor
     apm_logits: Tensor
+
+
+CONFIG_FILE, WEIGHTS_FILE, BACKBONE_FILE = "fsn_config.json", "fsn.pt", "backbone.pt"
+PRETRAINED_FORMAT = 1
 
 
 class FlexiSteps(nn.Module):
@@ -165,19 +173,41 @@ class FSNModel(nn.Module):
     ``DistributedDataParallel`` wrapper of this module all-reduce FSN's gradients.
     """
 
-    def __init__(self, backbone: nn.Module, flexisteps: FlexiSteps) -> None:
+    def __init__(self, backbone: nn.Module, flexisteps: FlexiSteps, config: FSNConfig | None = None) -> None:
         super().__init__()
         self.backbone = backbone
         self.fsn = flexisteps
+        apm_hidden = flexisteps.apm.mlp[0].out_features
+        bank = flexisteps.bank.horizons
+        self.config = config or FSNConfig(horizons=flexisteps.apm.horizons,
+                                          bank_horizons=None if bank == flexisteps.apm.horizons else bank,
+                                          apm_hidden=None if apm_hidden == flexisteps.spec.latent_dim else apm_hidden,
+                                          stage=flexisteps.backbone.stage)
         self._grad_flags: list | None = None
 
     def forward(self, batch: Any, horizon: int | Tensor | None = None, *, labels: Tensor | None = None,
                 mode: str = "predict", **loss_options) -> FSNOutput | dict[str, Tensor]:
+        """``mode="predict"``: :meth:`FlexiSteps.forward`; ``mode="loss"``: FSN's training terms, the
+        config's loss fields (route, lambda_kl, temperature, apm_weight) updated by ``loss_options``."""
         if mode == "predict":
             return self.fsn(batch, horizon)
         if mode == "loss":
-            return self.fsn.losses(batch, labels, **loss_options)
+            return self.fsn.losses(batch, labels, **{**self.config.loss_options(), **loss_options})
         raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+
+    def save_pretrained(self, path: str | Path, backbone: bool = False) -> Path:
+        """Write ``path/fsn_config.json`` (the config and the adapter's registered name) and ``path/fsn.pt``
+        (the APM's and the bank's weights; with ``backbone``, ``path/backbone.pt`` too), atomically.
+        Returns ``path``."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        source = self.fsn.backbone.manager.source
+        atomic_write_json(path / CONFIG_FILE, {"format": PRETRAINED_FORMAT, "config": self.config.to_dict(),
+                                               "adapter": source if isinstance(source, str) else None})
+        atomic_torch_save(self.fsn.state_dict(), path / WEIGHTS_FILE)
+        if backbone:
+            atomic_torch_save(self.backbone.state_dict(), path / BACKBONE_FILE)
+        return path
 
     def prepare_training(self, train_apm: bool = False, batch: Any = None, labels: Tensor | None = None, *,
                          probes: Sequence[tuple[Any, Tensor | None]] = (), **loss_options) -> FSNModel:
@@ -224,11 +254,46 @@ class FSNModel(nn.Module):
         self.remove()
 
 
-def retrofit(model: nn.Module, adapter: str | Any, horizons: Iterable[int] = range(5, 31),
-             bank_horizons: Iterable[int] | None = None, apm_hidden: int | None = None) -> FSNModel:
+def retrofit(model: nn.Module, adapter: str | Any, horizons: Iterable[int] | None = None,
+             bank_horizons: Iterable[int] | None = None, apm_hidden: int | None = None, *,
+             config: FSNConfig | None = None, **options: Any) -> FSNModel:
     """Attach FSN to ``model`` (left unchanged) through ``adapter`` (a registered name or an object).
 
+    Args:
+        config: an :class:`~fsn_plugin.fsn_config.FSNConfig`; ``horizons``, ``bank_horizons``,
+            ``apm_hidden`` and ``options`` (its other fields) given here replace its fields. Default
+            horizons: 5..F of the backbone.
+
     Returns:
-        An :class:`FSNModel` whose ``backbone`` is ``model`` and whose ``fsn`` holds the APM and bank.
+        An :class:`FSNModel` whose ``backbone`` is ``model``, whose ``fsn`` holds the APM and bank and whose
+        ``config`` is the resolved config.
     """
-    return FSNModel(model, FlexiSteps(model, adapter, horizons, bank_horizons, apm_hidden))
+    given = {k: v for k, v in (("horizons", horizons), ("bank_horizons", bank_horizons),
+                               ("apm_hidden", apm_hidden)) if v is not None}
+    config = FSNConfig.of(config, **given, **options)  # checked before any hook attaches
+    manager = adapter if isinstance(adapter, AdapterManager) else AdapterManager(adapter, stage=config.stage)
+    config = config.resolved(adapter_spec(manager, model).future_steps)
+    return FSNModel(model, FlexiSteps(model, manager, config.horizons, config.bank_horizons, config.apm_hidden), config)
+
+
+def from_pretrained(model: nn.Module, path: str | Path, adapter: str | Any | None = None) -> FSNModel:
+    """FSN rebuilt on ``model`` from :meth:`FSNModel.save_pretrained`'s ``path``: the saved config, the
+    saved adapter name (or ``adapter``), the APM's and the bank's weights (and the backbone's, where they
+    were saved). Weights load with ``weights_only=True`` and ``strict=True``."""
+    path = Path(path)
+    try:
+        saved = json.loads((path / CONFIG_FILE).read_text())
+        config = FSNConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved["config"].items()})
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise CheckpointError(f"{path / CONFIG_FILE}: not a saved FSN config ({error})") from None
+    adapter = adapter if adapter is not None else saved.get("adapter")
+    if adapter is None:
+        raise CheckpointError(f"{path / CONFIG_FILE}: saved with an adapter object, not a name: pass adapter=")
+    if (path / BACKBONE_FILE).exists():
+        model.load_state_dict(load_checkpoint(path / BACKBONE_FILE))
+    fsn = retrofit(model, adapter, config=config)
+    try:
+        fsn.fsn.load_state_dict(load_checkpoint(path / WEIGHTS_FILE))
+    except RuntimeError as error:
+        raise CheckpointError(f"{path / WEIGHTS_FILE}: does not fit this backbone ({str(error).splitlines()[0]})") from None
+    return fsn
