@@ -297,6 +297,16 @@ def test_fln_lengths_each_get_their_own_parameters_starting_from_the_trained_one
     assert torch.allclose(reloaded(x), fln(x))
 
 
+def test_fine_tuned_strategies_are_selected_on_the_mean_over_the_observation_lengths(compared):
+    # every fine-tuning starts from orig and is scored alike: the dev minFDE at F averaged over compare.lengths
+    # (2 and 10 of 20 here), worse than orig's own full-history dev minFDE, which selects IR
+    stages = json.loads((compared / "manifest.json").read_text())["stages"]
+    start = {name: stages[name]["curve"][0][1] for name in ("rm_s0", "fln_s0", "lakd_s0", "orig+ft_s0", "orig+ft3x_s0")}
+    assert max(start.values()) - min(start.values()) < 1e-9, start
+    ir = stages["ir"]["curve"][stages["ir"]["best_epoch"]][1]
+    assert start["rm_s0"] > ir + 0.05, (start, ir)  # the full-history metric would give ir exactly
+
+
 def test_two_processes_compare_as_one_with_the_doubled_batch(synthetic_data, tmp_path):
     """rm's and LaKD's random cuts are keyed by sample, LaKD's KL, FLN's calibration and the soft-masking
     strength are global means: two DDP ranks train what one process trains on their joined batches."""

@@ -104,7 +104,7 @@ class Harness:
             batches = (lambda every: lambda epoch: Repeated(every(epoch), updates, protocol.engine.accumulate))(batches)
         protocol.fit_stage(name, modules, on_device, batches,
                            self.cfg["compare"]["epochs"] * repeat, protocol.finetune_lr(), self.cfg["train"]["grad_clip"],
-                           protocol.backbone_minfde(view, self.F), seed=seed, module=module or view.train_module,
+                           self.lengths_minfde(view), seed=seed, module=module or view.train_module,
                            prepare=protocol.backbone_training(view, self.F, prepare),
                            after_backward=after_backward)
 
@@ -115,6 +115,15 @@ class Harness:
         return summed[0] / summed[1]
 
     # ------------------------------------------------------------------ observation length
+
+    def lengths_minfde(self, view: BackboneView):
+        """The selection metric of a strategy's or control's fine-tuning: the mean over ``compare.lengths`` of
+        the dev focal minFDE at F (m) with every history cut to that length, the matrix's averaged column
+        at F on the dev split (a length strategy is chosen on what it is for, every strategy alike)."""
+        per_length = [self.protocol.dev_minfde(
+            view, lambda batch, length=length: {self.F: view.backbone_prediction(self.truncate(view, batch, length))},
+            [self.F]) for length in self.cfg["compare"]["lengths"]]
+        return lambda: float(np.mean([metric() for metric in per_length]))
 
     def truncate(self, view: BackboneView, batch: Any, steps: Tensor | int) -> Any:
         agents = view.targets(batch).scene
