@@ -1,5 +1,9 @@
 """Trajectory metrics at several horizons in one pass, as accumulating objects with functional twins.
 
+The objects' states are sums: under data parallelism ``compute()`` sums them over the processes of the
+default process group (as torchmetrics' ``dist_reduce_fx="sum"`` states), so every rank reports the metric of
+all ranks' batches; the local state is left as it was.
+
 Conventions (Argoverse): the best mode is the one with the smallest final displacement at the horizon;
 minADE is that mode's average displacement; a miss is a best-mode FDE above ``miss_threshold_m``;
 Brier-minFDE adds ``(1 - p_best)^2``. Joint metrics (the INTERACTION multi-agent challenge's,
@@ -58,6 +62,28 @@ def _errors(pred: Tensor, gt: Tensor, gt_valid: Tensor, horizons: Sequence[int])
     return ade, fde, counts
 
 
+def _world() -> int:
+    """The number of processes of the default process group (1 outside one)."""
+    distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
+    return torch.distributed.get_world_size() if distributed else 1
+
+
+def _summed(tensors: Sequence[Tensor]) -> list[Tensor]:
+    """Each of ``tensors`` summed over the processes of the default process group (copies; the tensors as
+    they are in one process): the accumulated state of a metric class, reduced as torchmetrics' ``sum``
+    states are, so ``compute()`` gives every rank the metric of all ranks' batches."""
+    if _world() == 1:
+        return list(tensors)
+    device = torch.device("cuda") if torch.distributed.get_backend() == "nccl" else torch.device("cpu")
+    flat = torch.cat([t.reshape(-1).to(device, torch.float64) for t in tensors])
+    torch.distributed.all_reduce(flat)
+    out, start = [], 0
+    for t in tensors:
+        out.append(flat[start: start + t.numel()].view_as(t).cpu().to(t.dtype))
+        start += t.numel()
+    return out
+
+
 def _summarise(sums: dict[str, Tensor], count: Tensor, keys: Sequence[str], horizons) -> dict:
     out = {}
     for h_i, h in enumerate(horizons):
@@ -108,10 +134,17 @@ class DisplacementMetrics:
             self.sums["brier_minFDE"] += ((min_fde + (1 - p_best).square()) * weight).sum(0).cpu()
         self.count += weight.sum(0).cpu()
 
+    def state(self) -> list[Tensor]:
+        """The accumulated sums, count and whether every batch had probabilities, as tensors to sum."""
+        return [*(self.sums[key] for key in DISPLACEMENT_KEYS), self.count,
+                torch.tensor([0.0 if self.has_probs else 1.0], dtype=torch.float64)]
+
     def compute(self) -> dict[int, dict[str, float | int | None]]:
-        """``{h: {"count", "minADE", "minFDE", "MR", "brier_minFDE"}}`` (Brier only if every batch had probs)."""
-        keys = DISPLACEMENT_KEYS if self.has_probs else DISPLACEMENT_KEYS[:3]
-        return _summarise(self.sums, self.count, keys, self.horizons)
+        """``{h: {"count", "minADE", "minFDE", "MR", "brier_minFDE"}}`` (Brier only if every batch had probs),
+        over every process's batches under data parallelism."""
+        *sums, count, no_probs = _summed(self.state())
+        keys = DISPLACEMENT_KEYS if float(no_probs) == 0 else DISPLACEMENT_KEYS[:3]
+        return _summarise(dict(zip(DISPLACEMENT_KEYS, sums)), count, keys, self.horizons)
 
 
 def _box_corners_overlap(center_a: Tensor, heading_a: Tensor, size_a: Tensor,
@@ -311,11 +344,13 @@ class JointMetrics:
 
     def compute(self) -> dict[int, dict[str, float | int | None]]:
         """``{h: {"count" (scenes), "minJointADE", "minJointFDE", "minJointMR", "consistent_minJointMR",
-        "CCR", "ccr_count"}}``."""
-        out = _summarise(self.sums, self.count, JOINT_KEYS[:4], self.horizons)
+        "CCR", "ccr_count"}}``, over every process's batches under data parallelism."""
+        *values, count, ccr_count = _summed([*(self.sums[key] for key in JOINT_KEYS), self.count, self.ccr_count])
+        sums = dict(zip(JOINT_KEYS, values))
+        out = _summarise(sums, count, JOINT_KEYS[:4], self.horizons)
         for h_i, h in enumerate(self.horizons):
-            n = int(self.ccr_count[h_i])
-            out[h]["CCR"] = float(self.sums["CCR"][h_i] / n) if n else None
+            n = int(ccr_count[h_i])
+            out[h]["CCR"] = float(sums["CCR"][h_i] / n) if n else None
             out[h]["ccr_count"] = n
         return out
 
@@ -342,32 +377,45 @@ class AdaptiveMetrics:
     """Displacement metrics with each agent scored at its own horizon (FSN's adaptive mode).
 
     ``update(..., horizon [N])``; ``compute()`` gives ``{"count", "minADE", "minFDE", "MR",
-    "brier_minFDE", "mean_horizon"}`` over the scored agents (None values when there are none).
+    "brier_minFDE", "mean_horizon"}`` over the scored agents (None values when there are none), over every
+    process's batches under data parallelism.
+
+    Args:
+        horizons: every horizon an agent may get (steps; FSN's bank), so every process holds the same bins.
+        miss_threshold_m: as :class:`DisplacementMetrics`'.
     """
 
-    def __init__(self, miss_threshold_m: float = 2.0) -> None:
-        self.miss_threshold_m = miss_threshold_m
+    def __init__(self, horizons: Sequence[int], miss_threshold_m: float = 2.0) -> None:
+        self.horizons, self.miss_threshold_m = tuple(horizons), miss_threshold_m
         self.reset()
 
     def reset(self) -> None:
-        self.bins: dict[int, DisplacementMetrics] = {}
+        self.bins = {h: DisplacementMetrics([h], self.miss_threshold_m) for h in self.horizons}
 
     def update(self, pred: Tensor, gt: Tensor, gt_valid: Tensor | None, probs: Tensor | None,
                eval_mask: Tensor | None, horizon: Tensor) -> None:
         scored = torch.ones_like(horizon, dtype=torch.bool) if eval_mask is None else eval_mask
+        unknown = sorted(set(torch.unique(horizon[scored]).tolist()) - set(self.horizons))
+        if unknown:
+            raise ValueError(f"horizon: {unknown[0]} is not one of the metric's horizons {self.horizons}")
         for h in torch.unique(horizon[scored]).tolist():
             rows = torch.nonzero(scored & (horizon == h)).squeeze(1)
-            metric = self.bins.setdefault(h, DisplacementMetrics([h], self.miss_threshold_m))
-            metric.update(pred[rows], gt[rows], None if gt_valid is None else gt_valid[rows],
-                          None if probs is None else probs[rows])
+            self.bins[h].update(pred[rows], gt[rows], None if gt_valid is None else gt_valid[rows],
+                                None if probs is None else probs[rows])
 
     def compute(self) -> dict[str, float | int | None]:
-        count = sum(int(m.count[0]) for m in self.bins.values())
-        keys = DISPLACEMENT_KEYS if all(m.has_probs for m in self.bins.values()) else DISPLACEMENT_KEYS[:3]
-        out: dict = {"count": count}
-        for key in keys:
-            out[key] = float(sum(m.sums[key][0] for m in self.bins.values()) / count) if count else None
-        out["mean_horizon"] = (sum(h * float(m.count[0]) for h, m in self.bins.items()) / count) if count else None
+        states = [metric.state() for metric in self.bins.values()]
+        summed = _summed([t for state in states for t in state])
+        width = len(states[0])
+        per_bin = [summed[i * width: (i + 1) * width] for i in range(len(states))]  # sums..., count, no_probs
+        count = sum(float(state[-2][0]) for state in per_bin)
+        keys = DISPLACEMENT_KEYS if all(float(state[-1]) == 0 for state in per_bin) else DISPLACEMENT_KEYS[:3]
+        out: dict = {"count": int(count)}
+        for k, key in enumerate(DISPLACEMENT_KEYS):
+            if key in keys:
+                out[key] = float(sum(state[k][0] for state in per_bin) / count) if count else None
+        out["mean_horizon"] = (sum(h * float(state[-2][0]) for h, state in zip(self.bins, per_bin)) / count
+                               if count else None)
         return out
 
 

@@ -92,7 +92,7 @@ def test_nan_at_invalid_ground_truth_steps_never_leaks():
     assert [out[h]["count"] for h in (5, 10, 20, 30)] == [4, 4, 3, 3]
     joint = joint_metrics(pred, holes, torch.tensor([0, 0, 1, 1]), [10, 30], valid)
     assert joint == joint_metrics(pred, gt, torch.tensor([0, 0, 1, 1]), [10, 30], valid)
-    adaptive = AdaptiveMetrics()
+    adaptive = AdaptiveMetrics([10, 30])
     adaptive.update(pred, holes, valid, None, None, torch.tensor([10, 10, 30, 30]))
     assert adaptive.compute()["count"] == 4 and not math.isnan(adaptive.compute()["minADE"])
 
@@ -100,7 +100,7 @@ def test_nan_at_invalid_ground_truth_steps_never_leaks():
 def test_adaptive_metrics_score_each_agent_at_its_horizon():
     gt = torch.stack([track(1.0), track(2.0)])
     pred = torch.stack([track(1.1), track(2.0) + 1.0]).unsqueeze(1)
-    metric = AdaptiveMetrics()
+    metric = AdaptiveMetrics([10, 20, 30])
     metric.update(pred, gt, None, None, None, torch.tensor([10, 20]))
     out = metric.compute()
     assert out["count"] == 2 and out["mean_horizon"] == 15
@@ -329,3 +329,54 @@ def test_per_scene_errors_and_totals_accumulated_over_batches_equal_one_pass():
         for key in JOINT_KEYS:
             assert metric.compute()[h][key] == pytest.approx(total[h][key], rel=1e-12)
             assert total[h][key] == pytest.approx(float(whole[key][:, h_i].nanmean()), rel=1e-12)
+
+
+def _data(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    pred = torch.randn(40, 6, T, 2, generator=g, dtype=torch.float64).cumsum(2)
+    gt = torch.randn(40, T, 2, generator=g, dtype=torch.float64).cumsum(1)
+    valid = torch.rand(40, T, generator=g) > 0.1
+    probs = torch.rand(40, 6, generator=g, dtype=torch.float64).softmax(-1)
+    scene = torch.arange(40) // 4
+    horizon = torch.tensor([10, 20, 30])[torch.arange(40) % 3]
+    return pred, gt, valid, probs, scene, horizon
+
+
+def _all_three(rows):
+    """The three metric objects after update() on ``rows`` of :func:`_data`, computed."""
+    pred, gt, valid, probs, scene, horizon = (x[rows] for x in _data())
+    displacement, joint, adaptive = DisplacementMetrics([5, 10, 30]), JointMetrics([10, 30]), AdaptiveMetrics([10, 20, 30])
+    displacement.update(pred, gt, valid, probs)
+    joint.update(pred, gt, scene, valid)
+    adaptive.update(pred, gt, valid, probs, None, horizon)
+    return {"displacement": displacement.compute(), "joint": joint.compute(), "adaptive": adaptive.compute()}
+
+
+def _metrics_on_rank(rank: int, init: str, out: str) -> None:
+    torch.distributed.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
+    try:
+        torch.save(_all_three(slice(0, 16) if rank == 0 else slice(16, 40)), f"{out}.{rank}")  # whole scenes each
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_two_processes_compute_the_metrics_of_both_ranks_batches(tmp_path):
+    """As torchmetrics' MetricTester: the class on all rows, the functional twin, and two gloo processes on
+    halves agree; each rank's compute() reports all ranks' batches."""
+    import torch.multiprocessing as mp
+
+    whole = _all_three(slice(None))
+    pred, gt, valid, probs, scene, _ = _data()
+    assert whole["displacement"] == displacement_metrics(pred, gt, [5, 10, 30], valid, probs)
+    assert whole["joint"] == joint_metrics(pred, gt, scene, [10, 30], valid)
+    mp.spawn(_metrics_on_rank, args=(f"file://{tmp_path / 'store'}", str(tmp_path / "metrics")), nprocs=2)
+    for rank in (0, 1):
+        ranked = torch.load(f"{tmp_path / 'metrics'}.{rank}", weights_only=False)
+        assert ranked["displacement"].keys() == whole["displacement"].keys()
+        for name, table in whole.items():
+            flat = {h: v for h, v in table.items()} if name != "adaptive" else {"all": table}
+            other = {h: v for h, v in ranked[name].items()} if name != "adaptive" else {"all": ranked[name]}
+            for h, cell in flat.items():
+                for key, value in cell.items():
+                    assert other[h][key] == pytest.approx(value, rel=1e-12), (name, h, key)
+    assert _all_three(slice(0, 16))["displacement"][30]["count"] < whole["displacement"][30]["count"]  # one rank's own
