@@ -19,7 +19,11 @@ from typing import Any
 import yaml
 
 from fsn_plugin.horizons import parse_horizons
-from fsn_plugin.protocol.engine import ACCELERATORS, PRECISIONS, STRATEGIES
+
+# the engine's choices (fsn_plugin.protocol.engine reads them from here: the config is below the protocol)
+STRATEGIES = ("auto", "ddp", "ddp_spawn")
+PRECISIONS = ("32", "64", "bf16-mixed", "16-mixed")
+ACCELERATORS = ("auto", "cpu", "cuda", "gpu")
 
 DEFAULTS: dict[str, Any] = {
     "name": "run",

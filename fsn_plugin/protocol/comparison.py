@@ -33,14 +33,14 @@ from __future__ import annotations
 import csv
 import io
 import math
-import re
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from fsn_plugin.io import atomic_write_json, atomic_write_text
-from fsn_plugin.protocol.report import _cell, _interval as _interval_text, _pm, gate_headline, gate_markdown
+from fsn_plugin.protocol.formatting import cell as _cell, interval as _interval_text, pm as _pm
+from fsn_plugin.protocol.report import gate_headline, gate_markdown
 from fsn_plugin.protocol.summary import _interval, focal_mean, groups_of, mean_std
 
 CELL_KEYS = ("minADE", "minFDE", "MR")  # the order LaKD's tables give (K = 6: the best of the modes)
@@ -446,8 +446,3 @@ def write_comparison(summary: dict, out_dir: Path, plots: bool = True,
                 written.append(out_dir / "dev_curve.png")
                 figures.dev_curve(summary["gate"], written[-1])
     return written
-
-
-def file_stem(strategy: str) -> str:
-    """A strategy name as part of a file name ('+' kept, anything but letters, digits, '+', '.', '-' -> '_')."""
-    return re.sub(r"[^A-Za-z0-9+.\-]", "_", strategy)

@@ -29,9 +29,6 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-STRATEGIES = ("auto", "ddp", "ddp_spawn")
-PRECISIONS = ("32", "64", "bf16-mixed", "16-mixed")
-ACCELERATORS = ("auto", "cpu", "cuda", "gpu")
 _FABRIC_PRECISION = {"32": "32-true", "64": "64-true", "bf16-mixed": "bf16-mixed", "16-mixed": "16-mixed"}
 
 

@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fsn_plugin.io import atomic_write_bytes  # noqa: E402
+from fsn_plugin.protocol.formatting import file_stem  # noqa: E402
 
 STYLES = {"IT": "o-", "IR": "s-", "IR+ft": "d--", "FSN": "^-"}
 
@@ -177,7 +178,6 @@ def matrix_difference(summary: dict, strategy: str, path: Path, metric: str = "m
 def comparison_plots(summary: dict, out_dir: Path) -> list[Path]:
     """Per strategy ``comparison_minFDE_<S>.png`` (:func:`matrix_heatmap`) and, but for the reference,
     ``comparison_minFDE_<S>_minus_<reference>.png`` (:func:`matrix_difference`); returns the paths."""
-    from fsn_plugin.protocol.comparison import file_stem
 
     written = []
     reference = summary["meta"]["reference"]

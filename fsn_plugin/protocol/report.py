@@ -20,8 +20,8 @@ from typing import Callable
 from fsn_plugin.io import atomic_write_text
 from fsn_plugin.metrics import JOINT_KEYS
 from fsn_plugin.protocol import paper
+from fsn_plugin.protocol.formatting import MARGINAL_CELL, cell as _cell, interval as _interval, pm as _pm
 
-MARGINAL_CELL = ("minFDE", "minADE", "MR")  # Table 1's cells, per agent
 JOINT_CELL = ("minJointADE", "minJointFDE", "CCR")  # Table 1's cells under joint metrics, per scene
 
 
@@ -44,28 +44,6 @@ def _table1_source(results: dict) -> tuple[dict, tuple[str, ...], str, str]:
     if results["meta"].get("metrics") == "joint":
         return results["summary"]["joint"], JOINT_CELL, "minJointFDE", "scenes"
     return results["summary"], MARGINAL_CELL, "minFDE", "agents"
-
-
-def _pm(value: list | None, digits: int = 3) -> str:
-    """``[mean, std]`` -> 'mean ± std' ('mean' for one seed, '-' for none)."""
-    if value is None:
-        return "-"
-    mean, std = value
-    return f"{mean:.{digits}f}" if std is None else f"{mean:.{digits}f} ± {std:.{digits}f}"
-
-
-def _cell(cell: dict | None, keys: tuple[str, ...] = MARGINAL_CELL) -> str:
-    if not cell or not cell["count"]:
-        return "-"
-    return " / ".join(_pm(cell[key]) for key in keys)
-
-
-def _interval(interval: dict, unit: str = "agents") -> str:
-    """'-0.123 [-0.200, -0.050]*' (* where the 95% interval excludes 0); '-' when no ``unit`` was left."""
-    if interval[unit] == 0:
-        return "-"
-    mark = "*" if interval["excludes_zero"] else ""
-    return f"{interval['mean']:+.3f} [{interval['low']:+.3f}, {interval['high']:+.3f}]{mark}"
 
 
 def _seeds(n: int) -> str:
