@@ -526,7 +526,7 @@ class Protocol:
         The copy's own decoder is frozen: the bank replaces it, so it would get no gradient.
         """
         model = copy.deepcopy(ir.model)
-        fsn = FlexiSteps(model, self.manager.adapter, self.cfg["horizons"]["labels"], self.cfg["horizons"]["bank"],
+        fsn = FlexiSteps(model, self.manager, self.cfg["horizons"]["labels"], self.cfg["horizons"]["bank"],
                          apm_hidden=self.cfg["apm"]["hidden"]).to(self.device)
         if self.cfg["fsn"]["warm_start"]:
             fsn.warm_start_bank()
