@@ -119,6 +119,10 @@ class BackboneView:
         if not self.spec.agent_separable and not self.manager.hook.fsn_select_output.get_hookimpls():
             raise PluginError(f"adapter {self.manager.name!r}: a decoder declared not agent-separable needs "
                               "the fsn_select_output hook")
+        if self.spec.agent_separable and not self.manager.hook.fsn_select_agents.get_hookimpls():
+            raise PluginError(f"adapter {self.manager.name!r}: an agent-separable decoder (AdapterSpec's default) "
+                              "needs the fsn_select_agents hook; a decoder that attends across agents declares "
+                              "agent_separable=False and implements fsn_select_output instead")
         self.stage = stage_of(self.spec, self.manager.stage, self.manager.name)
         # at a multi-stage backbone's decoder stage the baselines are the decoder's output, the forward ends there
         self.at_decoder = bool(self.spec.stages) and self.stage == self.spec.stages[0]

@@ -72,8 +72,9 @@ class Recording:
         count = self.counts.get(slot, 0) + 1
         self.counts[slot] = count
         if count > 1 and self.repeat == "error":
-            raise CaptureError(f"{self.owner}: the module of '{slot}' ran {count} times in one forward; declare "
-                               f"AdapterSpec(repeated_calls='first' or 'last') if that is intended")
+            hint = ("declare AdapterSpec(repeated_calls='first' or 'last') if that is intended" if self.owner == "fsn_spec"
+                    else "it must run once per call")
+            raise CaptureError(f"{self.owner}: the module of '{slot}' ran a second time in one forward; {hint}")
         if count == 1 or self.repeat == "last":
             self.values[slot] = value
         if slot == self.stop_at:

@@ -22,8 +22,8 @@ from fsn_plugin import hookspecs
 from fsn_plugin.hookspecs import PROJECT
 from fsn_plugin.score.scores import BUILTIN_SCORES
 
-RETROFIT_HOOKS = ("fsn_spec", "fsn_build_decoder", "fsn_select_agents", "fsn_prediction", "fsn_targets",
-                  "fsn_loss")
+RETROFIT_HOOKS = ("fsn_spec", "fsn_build_decoder", "fsn_prediction", "fsn_targets", "fsn_loss")  # and, for an
+# agent-separable decoder (the default), fsn_select_agents; else fsn_select_output (checked with the spec)
 PROTOCOL_HOOKS = ("fsn_model_options", "fsn_build_model", "fsn_transform", "fsn_collate")
 
 

@@ -176,9 +176,15 @@ def _check_bank_decoders(view: BackboneView, call, batch: Any, index: Tensor, pr
         handle.remove()
     _require(_close(again.traj, pred.traj, atol=1e-4), warm_hook, "a sub-decoder for F steps, warm-started from "
              "the backbone, must reproduce the backbone's decoder")
-    features = view.kl_features(seen[0]) if seen else None
-    _require(isinstance(features, Tensor) and features.shape[0] == n, "fsn_kl_features" if view.manager.hook
-             .fsn_kl_features.get_hookimpls() else "fsn_spec.feature_agent_dim",
+    _require(len(seen) == 1, "fsn_spec.feature_path", f"{spec.feature_path!r} ran {len(seen)} times in one call "
+             "of the decoder: the KL term distils one feature per call, so name a module that runs once")
+    has_layout = bool(view.manager.hook.fsn_kl_features.get_hookimpls())
+    features = view.kl_features(seen[0])
+    if not has_layout and isinstance(features, Tensor) and features.dim() == 2 and features.shape[0] == n * spec.num_modes:
+        raise AdapterCheckError("fsn_kl_features", f"the KL feature is [N·K={features.shape[0]}, D] (agents and "
+                                "modes in one dimension): implement fsn_kl_features to lay it out [N, K, D]")
+    _require(isinstance(features, Tensor) and features.shape[0] == n, "fsn_kl_features" if has_layout
+             else "fsn_spec.feature_agent_dim",
              f"the KL feature laid out agents first must be [N={n}, ..., D], got {_describe(features)}")
 
 

@@ -82,7 +82,7 @@ def test_a_forward_nested_inside_a_forward_is_recorded_by_its_own_capture():
 def test_a_repeated_decoder_is_refused_unless_declared():
     torch.manual_seed(0)
     model = TwiceNet()
-    with pytest.raises(CaptureError, match="ran 2 times in one forward"):
+    with pytest.raises(CaptureError, match="ran a second time in one forward; declare AdapterSpec"):
         check_adapter(adapter(), model, tiny_batch(4))
     for policy, shift in (("first", 0.0), ("last", 1.0)):
         fsn = retrofit(model, adapter(policy), HORIZONS)

@@ -121,3 +121,50 @@ def test_batches_move_and_cast_to_the_runs_dtype(example_batch):
     from fsn_plugin.protocol.engine import precision_dtype
     opaque = Opaque()
     assert move_batch(opaque, "cpu", precision_dtype("32")) is opaque  # only precision 64 casts
+
+
+def _adapter_with_decoder(decoder_class, feature_path):
+    """The example adapter whose sub-decoders are ``decoder_class`` and whose KL feature is ``feature_path``."""
+    from fsn_example.plugin import ExampleAdapter
+    from fsn_plugin.hookspecs import hookimpl
+
+    class Adapter(ExampleAdapter):
+        @hookimpl
+        def fsn_spec(self, model):
+            return dataclasses.replace(ExampleAdapter.fsn_spec(self, model), feature_path=feature_path)
+
+        @hookimpl
+        def fsn_build_decoder(self, model, horizon):
+            return decoder_class(model.dim, horizon, model.num_modes)
+
+    return Adapter()
+
+
+def test_check_adapter_names_a_kl_feature_module_that_runs_twice_or_mixes_agents_and_modes(example_model, example_batch):
+    from fsn_example.model import MultiModalDecoder
+    from fsn_plugin.testing import AdapterCheckError
+
+    class Twice(MultiModalDecoder):  # a recurrent-style decoder that runs its feature module once per step
+        def forward(self, latent):
+            self.hidden(latent.unsqueeze(1) + self.modes)
+            return super().forward(latent)
+
+    class Flat(MultiModalDecoder):  # its feature is [N·K, D]
+        def __init__(self, *args):
+            super().__init__(*args)
+            self.flat = torch.nn.Identity()
+
+        def forward(self, latent):
+            hidden = self.hidden(latent.unsqueeze(1) + self.modes)
+            hidden = self.flat(hidden.reshape(-1, hidden.shape[-1])).view_as(hidden)
+            traj = self.traj(hidden).view(len(latent), self.num_modes, self.horizon, 2) * 10.0
+            return traj, self.logit(hidden).squeeze(-1)
+
+    with pytest.raises(AdapterCheckError, match="fsn_spec.feature_path: 'hidden' ran 2 times in one call of the decoder"):
+        check_adapter(_adapter_with_decoder(Twice, "hidden"), example_model, example_batch)
+    model = copy.deepcopy(example_model)
+    model.decoder = Flat(model.dim, model.decoder.horizon, model.num_modes)
+    model.decoder.load_state_dict(example_model.decoder.state_dict(), strict=False)
+    with pytest.raises(AdapterCheckError, match=r"fsn_kl_features: the KL feature is \[N·K=\d+, D\] .* implement "
+                                                r"fsn_kl_features"):
+        check_adapter(_adapter_with_decoder(Flat, "flat"), model, example_batch)

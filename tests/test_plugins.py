@@ -60,9 +60,32 @@ def test_incomplete_adapter_is_refused_with_the_missing_hooks():
         def fsn_targets(self, model, batch):
             return None
 
-    with pytest.raises(PluginError, match="missing required hooks: fsn_build_decoder, fsn_select_agents, "
-                                          "fsn_prediction, fsn_loss"):
+    with pytest.raises(PluginError, match="missing required hooks: fsn_build_decoder, fsn_prediction, fsn_loss"):
         AdapterManager(HalfAdapter())
+
+
+def test_fsn_select_agents_is_required_for_an_agent_separable_decoder_only(example_model):
+    import dataclasses
+
+    from fsn_example.plugin import ExampleAdapter
+    from fsn_plugin.backbone import BackboneView
+
+    class NoSelect(ExampleAdapter):
+        fsn_select_agents = None  # not a hook any more
+
+    with pytest.raises(PluginError, match="an agent-separable decoder .* needs the fsn_select_agents hook"):
+        BackboneView(example_model, NoSelect())
+
+    class Across(NoSelect):
+        @hookimpl
+        def fsn_spec(self, model):
+            return dataclasses.replace(ExampleAdapter.fsn_spec(self, model), agent_separable=False)
+
+        @hookimpl
+        def fsn_select_output(self, model, output, index):
+            return tuple(part[index] for part in output)
+
+    BackboneView(example_model, Across()).remove()  # runs the full call and keeps rows: no selection needed
 
 
 def test_adapter_with_a_wrong_hook_signature_is_refused():
