@@ -72,8 +72,8 @@ class Recording:
         count = self.counts.get(slot, 0) + 1
         self.counts[slot] = count
         if count > 1 and self.repeat == "error":
-            hint = ("declare AdapterSpec(repeated_calls='first' or 'last') if that is intended" if self.owner == "fsn_spec"
-                    else "it must run once per call")
+            hint = "it must run once per call" if self.owner != "fsn_spec" else \
+                "declare AdapterSpec(repeated_calls='first' or 'last') if that is intended"
             raise CaptureError(f"{self.owner}: the module of '{slot}' ran a second time in one forward; {hint}")
         if count == 1 or self.repeat == "last":
             self.values[slot] = value

@@ -12,7 +12,17 @@ Tensors follow the shapes named in each docstring: N agents of a batch, K modes,
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
 import pluggy
+
+if TYPE_CHECKING:  # annotations only: the contract imports nothing at run time
+    from torch import Tensor, nn
+
+    from fsn_plugin.data.scene import Scene
+    from fsn_plugin.strategies.base import Strategy
+    from fsn_plugin.types import AdapterSpec, DecoderCall, Prediction, Target
 
 PROJECT = "fsn_plugin"
 hookspec = pluggy.HookspecMarker(PROJECT)
@@ -23,7 +33,7 @@ hookimpl = pluggy.HookimplMarker(PROJECT)
 
 
 @hookspec
-def fsn_register_adapters(register):
+def fsn_register_adapters(register: Callable[[str, Callable[[], Any]], None]) -> None:
     """Register adapters by name.
 
     Args:
@@ -33,7 +43,7 @@ def fsn_register_adapters(register):
 
 
 @hookspec
-def fsn_register_scores(register):
+def fsn_register_scores(register: Callable[[str, Callable[..., Tensor]], None]) -> None:
     """Register horizon scores by name (used for labels and the Table 2 ablation).
 
     Args:
@@ -44,7 +54,7 @@ def fsn_register_scores(register):
 
 
 @hookspec
-def fsn_register_strategies(register):
+def fsn_register_strategies(register: Callable[[str, Callable[[], Strategy]], None]) -> None:
     """Register training strategies by name (the ``strategies:`` of a comparison run).
 
     Args:
@@ -57,7 +67,7 @@ def fsn_register_strategies(register):
 
 
 @hookspec(firstresult=True)
-def fsn_spec(model):
+def fsn_spec(model: nn.Module) -> AdapterSpec:
     """Say where FSN plugs into ``model``.
 
     Args:
@@ -70,7 +80,7 @@ def fsn_spec(model):
 
 
 @hookspec(firstresult=True)
-def fsn_build_decoder(model, horizon):
+def fsn_build_decoder(model: nn.Module, horizon: int) -> nn.Module:
     """Build the backbone's own decoder for ``horizon`` output steps (one sub-decoder of the bank).
 
     Args:
@@ -84,7 +94,7 @@ def fsn_build_decoder(model, horizon):
 
 
 @hookspec(firstresult=True)
-def fsn_select_agents(model, call, index):
+def fsn_select_agents(model: nn.Module, call: DecoderCall, index: Tensor) -> DecoderCall:
     """Cut a decoder call down to some agents.
 
     Args:
@@ -98,7 +108,7 @@ def fsn_select_agents(model, call, index):
 
 
 @hookspec(firstresult=True)
-def fsn_prediction(model, batch, output, index):
+def fsn_prediction(model: nn.Module, batch: Any, output: Any, index: Tensor) -> Prediction:
     """Turn a decoder output into a :class:`~fsn_plugin.types.Prediction` in the target frame.
 
     Args:
@@ -113,7 +123,7 @@ def fsn_prediction(model, batch, output, index):
 
 
 @hookspec(firstresult=True)
-def fsn_targets(model, batch):
+def fsn_targets(model: nn.Module, batch: Any) -> Target:
     """The ground truth of a batch.
 
     Args:
@@ -127,7 +137,7 @@ def fsn_targets(model, batch):
 
 
 @hookspec(firstresult=True)
-def fsn_loss(model, batch, output, index, horizon):
+def fsn_loss(model: nn.Module, batch: Any, output: Any, index: Tensor, horizon: int) -> dict[str, Any]:
     """The backbone's own training loss on a decoder output.
 
     Args:
@@ -150,7 +160,7 @@ def fsn_loss(model, batch, output, index, horizon):
 
 
 @hookspec(firstresult=True)
-def fsn_latent(model, batch, captured):
+def fsn_latent(model: nn.Module, batch: Any, captured: Any) -> Tensor:
     """Reduce what the latent module output to the per-agent latent the APM reads.
 
     Args:
@@ -165,7 +175,7 @@ def fsn_latent(model, batch, captured):
 
 
 @hookspec(firstresult=True)
-def fsn_kl_features(model, features):
+def fsn_kl_features(model: nn.Module, features: Tensor) -> Tensor:
     """Lay out the hidden feature captured inside a sub-decoder (``AdapterSpec.feature_path``) agents first.
 
     Args:
@@ -179,7 +189,7 @@ def fsn_kl_features(model, features):
 
 
 @hookspec(firstresult=True)
-def fsn_backbone_prediction(model, batch, output):
+def fsn_backbone_prediction(model: nn.Module, batch: Any, output: Any) -> Prediction:
     """The backbone's own prediction from its forward's output, for a model that post-processes its
     decoder's output (a refinement stage, say): the IT and IR baselines are read from this.
 
@@ -195,7 +205,7 @@ def fsn_backbone_prediction(model, batch, output):
 
 
 @hookspec(firstresult=True)
-def fsn_backbone_loss(model, batch, output, horizon):
+def fsn_backbone_loss(model: nn.Module, batch: Any, output: Any, horizon: int) -> dict[str, Any]:
     """The backbone's own training loss on its forward's output (the IT / IR trainings), for a model whose
     output is not its decoder's.
 
@@ -209,7 +219,7 @@ def fsn_backbone_loss(model, batch, output, horizon):
 
 
 @hookspec(firstresult=True)
-def fsn_select_output(model, output, index):
+def fsn_select_output(model: nn.Module, output: Any, index: Tensor) -> Any:
     """Cut a decoder output of all N agents down to some agents; required when the decoder is not
     agent-separable (``AdapterSpec.agent_separable=False``: the bank then runs the full call and keeps
     the rows it needs).
@@ -224,7 +234,7 @@ def fsn_select_output(model, output, index):
 
 
 @hookspec(firstresult=True)
-def fsn_warm_start(model, decoder, horizon):
+def fsn_warm_start(model: nn.Module, decoder: nn.Module, horizon: int) -> bool | None:
     """Initialise one sub-decoder of the bank from the backbone's trained decoder.
 
     Args:
@@ -242,7 +252,7 @@ def fsn_warm_start(model, decoder, horizon):
 
 
 @hookspec(firstresult=True)
-def fsn_model_options():
+def fsn_model_options() -> dict[str, Any]:
     """The backbone's options and their defaults; a config's ``model:`` section may set only these.
 
     Returns:
@@ -251,7 +261,7 @@ def fsn_model_options():
 
 
 @hookspec(firstresult=True)
-def fsn_build_model(options, horizon):
+def fsn_build_model(options: dict[str, Any], horizon: int) -> nn.Module:
     """Build a fresh backbone (the IT and IR baselines are trained from these).
 
     Args:
@@ -264,7 +274,7 @@ def fsn_build_model(options, horizon):
 
 
 @hookspec(firstresult=True)
-def fsn_transform(scene, options):
+def fsn_transform(scene: Scene, options: dict[str, Any]) -> Any:
     """Turn one scene of a data reader into one input sample of the backbone.
 
     Args:
@@ -277,7 +287,7 @@ def fsn_transform(scene, options):
 
 
 @hookspec(firstresult=True)
-def fsn_collate(samples):
+def fsn_collate(samples: list[Any]) -> Any:
     """Batch samples of ``fsn_transform``; agents of sample i follow those of sample i-1.
 
     Args:
@@ -292,7 +302,7 @@ def fsn_collate(samples):
 
 
 @hookspec(firstresult=True)
-def fsn_truncate_history(model, batch, steps):
+def fsn_truncate_history(model: nn.Module, batch: Any, steps: Tensor) -> Any:
     """The batch as if each agent had been observed for its last ``steps`` history steps only.
 
     The result must equal (in what the model computes for the agents it keeps) the transform of the
@@ -311,7 +321,7 @@ def fsn_truncate_history(model, batch, steps):
 
 
 @hookspec(firstresult=True)
-def fsn_length_specific(model):
+def fsn_length_specific(model: nn.Module) -> list[str]:
     """The parameters FLN's FlexiLength Adaptation gives each observation length its own copy of: the
     backbone's positional encodings and normalisation layers of its history encoder.
 

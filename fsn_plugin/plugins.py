@@ -159,7 +159,8 @@ class AdapterManager:
     """The plugin manager of one wrapped model: its adapter, validated, behind ``.hook``, and the backbone
     stage its rows are read from (``stage``: one of ``AdapterSpec.stages``; None: the first, if any)."""
 
-    def __init__(self, adapter: str | Any, required: tuple[str, ...] = RETROFIT_HOOKS, stage: str | None = None) -> None:
+    def __init__(self, adapter: str | Any, required: tuple[str, ...] = RETROFIT_HOOKS,
+                 stage: str | None = None) -> None:
         self.stage, self.required, self.source = stage, tuple(required), adapter
         self.adapter = get_adapter(adapter)
         self.name = adapter if isinstance(adapter, str) else type(adapter).__name__

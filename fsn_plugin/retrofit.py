@@ -220,9 +220,9 @@ class FSNModel(nn.Module):
         once and every parameter it leaves without a gradient is frozen too: the backbone's modules after
         its decoder, which FSN's forward never reaches (HPNet's refinement stage). Their AdamW update would
         be skipped anyway; frozen, DDP does not wait for them. Under DDP a parameter stays trainable if
-        any rank's batch reached it (:func:`~fsn_plugin.backbone.freeze_unreached`); ``probes`` (``(batch, labels)`` pairs,
-        the micro-batches of a step) probe several batches, a parameter reached by any stays trainable.
-        Gradients are left as they were.
+        any rank's batch reached it (:func:`~fsn_plugin.backbone.freeze_unreached`); ``probes`` (``(batch,
+        labels)`` pairs, the micro-batches of a step) probe several batches, a parameter reached by any
+        stays trainable. Gradients are left as they were.
         """
         if self._grad_flags is None:  # what remove() restores
             self._grad_flags = [(p, p.requires_grad) for p in self.parameters()]
@@ -295,5 +295,6 @@ def from_pretrained(model: nn.Module, path: str | Path, adapter: str | Any | Non
     try:
         fsn.fsn.load_state_dict(load_checkpoint(path / WEIGHTS_FILE))
     except RuntimeError as error:
-        raise CheckpointError(f"{path / WEIGHTS_FILE}: does not fit this backbone ({str(error).splitlines()[0]})") from None
+        raise CheckpointError(f"{path / WEIGHTS_FILE}: does not fit this backbone "
+                              f"({str(error).splitlines()[0]})") from None
     return fsn
