@@ -105,6 +105,14 @@ def test_summary_of_a_constant_offset():
     assert np.sum(apm["confusion"]["counts"]) == 2 * agents.sum()
 
 
+def test_a_difference_of_float_rounding_is_no_difference():
+    # a warm-started head against the head it copies: about 1e-6 m apart on every agent, a tight interval
+    columns, meta = _columns(1e-6)
+    interval = summarize(columns, meta)["fsn_minus_control"]["fde_kl"][30]
+    assert 0 < interval["low"] <= interval["high"] < 1e-5 and not interval["excludes_zero"]
+    assert summarize(*_columns(1e-3))["fsn_minus_control"]["fde_kl"][30]["excludes_zero"]  # a millimetre counts
+
+
 def test_no_difference_gives_an_interval_around_zero():
     out = summarize(*_columns(0.0))
     interval = out["fsn_minus_control"]["fde_kl"][20]

@@ -131,12 +131,16 @@ def _fixed(columns: dict[str, np.ndarray], model: str, threshold: float) -> dict
     return out
 
 
+RESOLUTION_M = 1e-4  # an interval within this of 0 does not exclude it: float rounding, below the tables' mm
+
+
 def _interval(diff: np.ndarray, seeds: list, unit: str = "agents", groups: np.ndarray | None = None) -> dict:
     """:func:`paired_bootstrap` of ``diff`` [S, rows] (resampled by ``groups``) as a dict; ``unit`` names the
-    count of rows used."""
+    count of rows used. ``excludes_zero`` needs the interval to clear 0 by :data:`RESOLUTION_M` (two models
+    equal but for float rounding, as a warm-started head and the head it copies, differ by about 1e-6 m)."""
     mean, low, high, used = paired_bootstrap(diff, groups=groups)
     return {"mean": mean, "low": low, "high": high, unit: used, "seeds": len(seeds),
-            "excludes_zero": bool(low > 0 or high < 0)}
+            "excludes_zero": bool(low > RESOLUTION_M or high < -RESOLUTION_M)}
 
 
 def _joint_fixed(columns: dict[str, np.ndarray], model: str) -> dict[int, dict]:
