@@ -177,12 +177,10 @@ class FSNModel(nn.Module):
         super().__init__()
         self.backbone = backbone
         self.fsn = flexisteps
-        apm_hidden = flexisteps.apm.mlp[0].out_features
         bank = flexisteps.bank.horizons
         self.config = config or FSNConfig(horizons=flexisteps.apm.horizons,
                                           bank_horizons=None if bank == flexisteps.apm.horizons else bank,
-                                          apm_hidden=None if apm_hidden == flexisteps.spec.latent_dim else apm_hidden,
-                                          stage=flexisteps.backbone.stage)
+                                          apm_hidden=flexisteps.apm.hidden, stage=flexisteps.backbone.stage)
         self._grad_flags: list | None = None
 
     def forward(self, batch: Any, horizon: int | Tensor | None = None, *, labels: Tensor | None = None,

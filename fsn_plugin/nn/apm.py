@@ -27,6 +27,7 @@ class APMHead(nn.Module):
                  dropout: float = 0.1) -> None:
         super().__init__()
         self.horizons = tuple(horizons)
+        self.hidden = hidden  # as given: None means the latent width
         hidden = hidden or latent_dim
         self.mlp = nn.Sequential(nn.Linear(latent_dim, hidden), nn.LayerNorm(hidden), nn.ReLU(),
                                  nn.Dropout(dropout), nn.Linear(hidden, len(self.horizons)))
