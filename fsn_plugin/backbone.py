@@ -68,12 +68,19 @@ def freeze_unreached(module: nn.Module, losses: Iterable[Callable[[], Tensor]]) 
     return frozen
 
 
-def adapter_spec(manager: AdapterManager, model: nn.Module) -> AdapterSpec:
-    """The adapter's ``fsn_spec`` of ``model``, checked to be an :class:`AdapterSpec`."""
-    spec = manager.hook.fsn_spec(model=model)
+def _spec(manager: AdapterManager, model: nn.Module, stage: str | None) -> AdapterSpec:
+    spec = manager.hook.fsn_spec(model=model, stage=stage)
     if not isinstance(spec, AdapterSpec):
         raise PluginError(f"fsn_spec: must return an AdapterSpec, got {type(spec).__name__}")
     return spec
+
+
+def adapter_spec(manager: AdapterManager, model: nn.Module) -> AdapterSpec:
+    """The adapter's ``fsn_spec`` of ``model`` at the manager's stage (resolved: None asks for the first),
+    checked to be an :class:`AdapterSpec` that has that stage."""
+    spec = _spec(manager, model, manager.stage)
+    stage = stage_of(spec, manager.stage, manager.name)
+    return spec if stage == manager.stage else _spec(manager, model, stage)
 
 
 def stage_of(spec: AdapterSpec, stage: str | None, adapter: str) -> str | None:
@@ -98,8 +105,9 @@ class DecoderRun(nn.Module):
         self.view = view
 
     def forward(self, batch: Any) -> tuple[Tensor, Any]:
-        latent, call = self.view.encode(batch)
-        return latent, self.view.decoder(*call.args, **call.kwargs)
+        recording = self.view.run_to_decoder(batch)
+        call = recording["decoder"]
+        return self.view.latent(recording, batch), self.view.decoder(*call.args, **call.kwargs)
 
 
 class BackboneView:
@@ -123,9 +131,18 @@ class BackboneView:
             raise PluginError(f"adapter {self.manager.name!r}: an agent-separable decoder (AdapterSpec's default) "
                               "needs the fsn_select_agents hook; a decoder that attends across agents declares "
                               "agent_separable=False and implements fsn_select_output instead")
+        self.captures = {name: submodule(model, path, f"captures[{name!r}]") for name, path in self.spec.captures.items()}
+        if self.captures and not self.manager.hook.fsn_decoder_call.get_hookimpls():
+            raise PluginError(f"adapter {self.manager.name!r}: AdapterSpec.captures are handed to the fsn_decoder_call "
+                              "hook, which the adapter does not implement")
         self.stage = stage_of(self.spec, self.manager.stage, self.manager.name)
-        # at a multi-stage backbone's decoder stage the baselines are the decoder's output, the forward ends there
+        # at a multi-stage backbone's decoder stage the baselines are the decoder's output, the forward ends there;
+        # at a later stage they are the model's output, and the bank's sub-decoders cover the stages up to it
         self.at_decoder = bool(self.spec.stages) and self.stage == self.spec.stages[0]
+        self.past_decoder = bool(self.spec.stages) and not self.at_decoder
+        if self.past_decoder and not self.manager.hook.fsn_backbone_prediction.get_hookimpls():
+            raise PluginError(f"adapter {self.manager.name!r}: at stage {self.stage!r}, past the decoder's, the "
+                              "baselines are the model's output: implement fsn_backbone_prediction")
         self.attached = False
         self.attach()
         self.train_module: nn.Module = DecoderRun(self) if self.at_decoder else model
@@ -139,22 +156,26 @@ class BackboneView:
     def attach(self) -> None:
         """Install the capture hooks (done on construction; again after :meth:`remove`)."""
         if not self.attached:
-            capture.install(self.latent_module)
-            capture.install(self.decoder)
+            for module in self._hooked():
+                capture.install(module)
             self.attached = True
 
     def remove(self) -> None:
         """Detach the capture hooks from the backbone (no-op if already removed)."""
         if self.attached:
-            capture.uninstall(self.latent_module)
-            capture.uninstall(self.decoder)
+            for module in self._hooked():
+                capture.uninstall(module)
             self.attached = False
+
+    def _hooked(self) -> list[nn.Module]:
+        return [self.latent_module, self.decoder, *self.captures.values()]
 
     def recording(self, stop: bool) -> Recording:
         """A fresh recording of this backbone's latent and decoder call (``stop``: end at the decoder)."""
         if not self.attached:
             raise PluginError("the FSN hooks were removed from this backbone (call attach() first)")
-        return Recording({"latent": self.latent_module}, {"decoder": self.decoder},
+        outputs = {"latent": self.latent_module, **{f"captures[{name!r}]": m for name, m in self.captures.items()}}
+        return Recording(outputs, {"decoder": self.decoder},
                          stop_at="decoder" if stop and self.spec.repeated_calls != "last" else None,
                          repeat=self.spec.repeated_calls)
 
@@ -163,26 +184,44 @@ class BackboneView:
         (the forward runs whole; read them with ``captured(recording)``)."""
         return self.recording(stop=False).active()
 
-    def captured(self, recording: Recording, batch: Any) -> tuple[Tensor, DecoderCall]:
-        """The latent [N, D] (reduced by ``fsn_latent`` where the adapter has it) and decoder call a
-        recording of a forward on ``batch`` holds."""
+    def latent(self, recording: Recording, batch: Any) -> Tensor:
+        """The latent [N, D] a recording of a forward on ``batch`` holds (reduced by ``fsn_latent`` where
+        the adapter has it)."""
         raw = recording["latent"]
         latent = self.manager.hook.fsn_latent(model=self.model, batch=batch, captured=raw)
-        return (raw if latent is None else latent), recording["decoder"]
+        return raw if latent is None else latent
 
-    def encode(self, batch: Any) -> tuple[Tensor, DecoderCall]:
-        """Run the backbone up to its decoder; return the latent [N, D] and the decoder call."""
+    def captured(self, recording: Recording, batch: Any) -> tuple[Tensor, DecoderCall]:
+        """The latent [N, D] and the bank's call (the decoder's, or what ``fsn_decoder_call`` builds from it
+        and the ``captures``) a recording of a forward on ``batch`` holds."""
+        call = recording["decoder"]
+        if self.manager.hook.fsn_decoder_call.get_hookimpls():
+            built = self.manager.hook.fsn_decoder_call(
+                model=self.model, batch=batch, call=call, stage=self.stage,
+                captured={name: recording[f"captures[{name!r}]"] for name in self.captures})
+            if built is not None and not isinstance(built, DecoderCall):
+                raise PluginError(f"fsn_decoder_call: must return a DecoderCall, got {type(built).__name__}")
+            call = built if built is not None else call
+        return self.latent(recording, batch), call
+
+    def run_to_decoder(self, batch: Any) -> Recording:
+        """Run the backbone up to its decoder; return the recording (latent, decoder call, captures)."""
         recording = self.recording(stop=True)
         with recording.active():
             try:
                 self.model(batch if isinstance(batch, Tensor) else copy.copy(batch))  # a forward may edit its batch
             except StopForward:
                 pass
-        return self.captured(recording, batch)
+        return recording
+
+    def encode(self, batch: Any) -> tuple[Tensor, DecoderCall]:
+        """Run the backbone up to its decoder; return the latent [N, D] and the bank's call."""
+        return self.captured(self.run_to_decoder(batch), batch)
 
     def decoder_output(self, batch: Any) -> tuple[Any, Tensor]:
         """The backbone's decoder output on ``batch`` (re-run from the recorded call) and the agents [N]."""
-        latent, call = self.encode(batch)
+        recording = self.run_to_decoder(batch)
+        call, latent = recording["decoder"], self.latent(recording, batch)
         return self.decoder(*call.args, **call.kwargs), torch.arange(latent.shape[0], device=latent.device)
 
     def training_loss(self, batch: Any, horizon: int, forward: nn.Module | None = None,
@@ -211,7 +250,7 @@ class BackboneView:
             with self.observe() as recording:
                 output = (forward or self.model)(batch if isinstance(batch, Tensor) else copy.copy(batch))
             terms = self.manager.hook.fsn_backbone_loss(model=self.model, batch=batch, output=output, horizon=horizon)
-            latent, _ = self.captured(recording, batch)
+            latent = self.latent(recording, batch)
         if terms is None:
             terms = self.loss(batch, output, torch.arange(latent.shape[0], device=latent.device), horizon)
         reg, cls = terms["reg"], terms["cls"]
@@ -245,17 +284,18 @@ class BackboneView:
     # ---------------------------------------------------------------- the adapter's hooks, bound
 
     def prediction(self, batch: Any, output: Any, index: Tensor) -> Prediction:
-        return self.manager.hook.fsn_prediction(model=self.model, batch=batch, output=output, index=index)
+        return self.manager.hook.fsn_prediction(model=self.model, batch=batch, output=output, index=index,
+                                                stage=self.stage)
 
     def loss(self, batch: Any, output: Any, index: Tensor, horizon: int) -> dict[str, Tensor]:
         return self.manager.hook.fsn_loss(model=self.model, batch=batch, output=output, index=index,
-                                          horizon=horizon)
+                                          horizon=horizon, stage=self.stage)
 
     def select(self, call: DecoderCall, index: Tensor) -> DecoderCall:
-        return self.manager.hook.fsn_select_agents(model=self.model, call=call, index=index)
+        return self.manager.hook.fsn_select_agents(model=self.model, call=call, index=index, stage=self.stage)
 
     def select_output(self, output: Any, index: Tensor) -> Any:
-        return self.manager.hook.fsn_select_output(model=self.model, output=output, index=index)
+        return self.manager.hook.fsn_select_output(model=self.model, output=output, index=index, stage=self.stage)
 
     def routing(self) -> tuple:
         """How the bank cuts a run down to some agents: ``(select, select_output)``, the second None for
@@ -264,7 +304,7 @@ class BackboneView:
 
     def kl_features(self, features: Tensor) -> Tensor:
         """A sub-decoder's hidden feature, agents first ([n, ..., D])."""
-        laid = self.manager.hook.fsn_kl_features(model=self.model, features=features)
+        laid = self.manager.hook.fsn_kl_features(model=self.model, features=features, stage=self.stage)
         return features.movedim(self.spec.feature_agent_dim, 0) if laid is None else laid
 
     @torch.no_grad()
@@ -273,7 +313,7 @@ class BackboneView:
         ``fsn_warm_start`` where the adapter has it, else tensors of equal shape are copied and an output
         layer with fewer rows takes the leading rows (its first steps when outputs are laid out step by
         step, as HiVT's and the example's are); other tensors keep their fresh initialisation."""
-        if self.manager.hook.fsn_warm_start(model=self.model, decoder=decoder, horizon=horizon):
+        if self.manager.hook.fsn_warm_start(model=self.model, decoder=decoder, horizon=horizon, stage=self.stage):
             return
         source = self.decoder.state_dict()
         for key, value in decoder.state_dict().items():
@@ -289,4 +329,4 @@ class BackboneView:
         return self.manager.hook.fsn_targets(model=self.model, batch=batch)
 
     def build_decoder(self, horizon: int) -> nn.Module:
-        return self.manager.hook.fsn_build_decoder(model=self.model, horizon=horizon)
+        return self.manager.hook.fsn_build_decoder(model=self.model, horizon=horizon, stage=self.stage)

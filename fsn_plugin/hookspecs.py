@@ -67,11 +67,13 @@ def fsn_register_strategies(register: Callable[[str, Callable[[], Strategy]], No
 
 
 @hookspec(firstresult=True)
-def fsn_spec(model: nn.Module) -> AdapterSpec:
+def fsn_spec(model: nn.Module, stage: str | None) -> AdapterSpec:
     """Say where FSN plugs into ``model``.
 
     Args:
         model: the backbone (an ``nn.Module``).
+        stage: the stage asked for (None: the adapter's first, or a one-stage backbone); a spec whose
+            ``stages`` lack it is refused with a one-line error.
 
     Returns:
         :class:`fsn_plugin.types.AdapterSpec`: the latent and decoder submodules, the feature module
@@ -80,12 +82,14 @@ def fsn_spec(model: nn.Module) -> AdapterSpec:
 
 
 @hookspec(firstresult=True)
-def fsn_build_decoder(model: nn.Module, horizon: int) -> nn.Module:
+def fsn_build_decoder(model: nn.Module, horizon: int, stage: str | None) -> nn.Module:
     """Build the backbone's own decoder for ``horizon`` output steps (one sub-decoder of the bank).
 
     Args:
         model: the backbone; its decoder's configuration (widths, modes) is read from it.
         horizon: output steps f of the new decoder.
+        stage: the stage the rows are read from; past the decoder's, the sub-decoder covers the
+            stages up to it (None for a one-stage backbone).
 
     Returns:
         A fresh ``nn.Module`` that takes the same call as the backbone's decoder and returns the
@@ -94,13 +98,16 @@ def fsn_build_decoder(model: nn.Module, horizon: int) -> nn.Module:
 
 
 @hookspec(firstresult=True)
-def fsn_select_agents(model: nn.Module, call: DecoderCall, index: Tensor) -> DecoderCall:
+def fsn_select_agents(model: nn.Module, call: DecoderCall, index: Tensor, stage: str | None) -> DecoderCall:
     """Cut a decoder call down to some agents.
 
     Args:
         model: the backbone.
-        call: :class:`fsn_plugin.types.DecoderCall` captured from the backbone's decoder.
+        call: :class:`fsn_plugin.types.DecoderCall` of the bank (captured from the backbone's decoder,
+            or built by ``fsn_decoder_call``).
         index: [n] long, the agents to keep, in this order.
+        stage: the stage the rows are read from (an ``AdapterSpec.stages`` entry; None for a one-stage
+            backbone).
 
     Returns:
         A :class:`~fsn_plugin.types.DecoderCall` for those n agents.
@@ -108,14 +115,16 @@ def fsn_select_agents(model: nn.Module, call: DecoderCall, index: Tensor) -> Dec
 
 
 @hookspec(firstresult=True)
-def fsn_prediction(model: nn.Module, batch: Any, output: Any, index: Tensor) -> Prediction:
+def fsn_prediction(model: nn.Module, batch: Any, output: Any, index: Tensor, stage: str | None) -> Prediction:
     """Turn a decoder output into a :class:`~fsn_plugin.types.Prediction` in the target frame.
 
     Args:
         model: the backbone.
         batch: the backbone's input batch.
-        output: what a decoder returned for the agents ``index``.
+        output: what a decoder (the backbone's, or a sub-decoder of ``stage``) returned for the agents ``index``.
         index: [n] long, the agents of ``output``.
+        stage: the stage the rows are read from (an ``AdapterSpec.stages`` entry; None for a one-stage
+            backbone).
 
     Returns:
         Prediction with ``traj`` [n, K, f, 2] in the frame of ``fsn_targets`` and ``logits`` [n, K].
@@ -137,15 +146,18 @@ def fsn_targets(model: nn.Module, batch: Any) -> Target:
 
 
 @hookspec(firstresult=True)
-def fsn_loss(model: nn.Module, batch: Any, output: Any, index: Tensor, horizon: int) -> dict[str, Any]:
+def fsn_loss(model: nn.Module, batch: Any, output: Any, index: Tensor, horizon: int,
+             stage: str | None) -> dict[str, Any]:
     """The backbone's own training loss on a decoder output.
 
     Args:
         model: the backbone.
         batch: the backbone's input batch.
-        output: a decoder output for the agents ``index``.
+        output: a decoder output (the form of ``fsn_prediction``'s) for the agents ``index``.
         index: [n] long, the agents of ``output``.
         horizon: f, the output's steps; the loss compares with the first f future steps.
+        stage: the stage the rows are read from (an ``AdapterSpec.stages`` entry; None for a one-stage
+            backbone).
 
     Returns:
         ``{"reg": scalar, "cls": scalar}``, the regression and classification terms (HiVT: Laplace NLL
@@ -175,12 +187,14 @@ def fsn_latent(model: nn.Module, batch: Any, captured: Any) -> Tensor:
 
 
 @hookspec(firstresult=True)
-def fsn_kl_features(model: nn.Module, features: Tensor) -> Tensor:
+def fsn_kl_features(model: nn.Module, features: Tensor, stage: str | None) -> Tensor:
     """Lay out the hidden feature captured inside a sub-decoder (``AdapterSpec.feature_path``) agents first.
 
     Args:
         model: the backbone.
         features: the feature module's output for the n agents a sub-decoder ran for.
+        stage: the stage the rows are read from (an ``AdapterSpec.stages`` entry; None for a one-stage
+            backbone).
 
     Returns:
         [n, ..., D] tensor; KL compares softmaxes over the last dimension. Default: the agent dimension
@@ -219,7 +233,7 @@ def fsn_backbone_loss(model: nn.Module, batch: Any, output: Any, horizon: int) -
 
 
 @hookspec(firstresult=True)
-def fsn_select_output(model: nn.Module, output: Any, index: Tensor) -> Any:
+def fsn_select_output(model: nn.Module, output: Any, index: Tensor, stage: str | None) -> Any:
     """Cut a decoder output of all N agents down to some agents; required when the decoder is not
     agent-separable (``AdapterSpec.agent_separable=False``: the bank then runs the full call and keeps
     the rows it needs).
@@ -227,6 +241,8 @@ def fsn_select_output(model: nn.Module, output: Any, index: Tensor) -> Any:
     Args:
         model: the backbone. output: a decoder output for all N agents.
         index: [n] long, the agents to keep, in this order.
+        stage: the stage the rows are read from (an ``AdapterSpec.stages`` entry; None for a one-stage
+            backbone).
 
     Returns:
         The decoder output form for those n agents.
@@ -234,17 +250,38 @@ def fsn_select_output(model: nn.Module, output: Any, index: Tensor) -> Any:
 
 
 @hookspec(firstresult=True)
-def fsn_warm_start(model: nn.Module, decoder: nn.Module, horizon: int) -> bool | None:
-    """Initialise one sub-decoder of the bank from the backbone's trained decoder.
+def fsn_warm_start(model: nn.Module, decoder: nn.Module, horizon: int, stage: str | None) -> bool | None:
+    """Initialise one sub-decoder of the bank from the backbone's trained decoder (and, past the
+    decoder's stage, from the stages after it).
 
     Args:
         model: the backbone (its decoder is ``AdapterSpec.decoder_path``).
         decoder: the sub-decoder built by ``fsn_build_decoder`` for ``horizon`` steps (edit in place).
         horizon: its steps f.
+        stage: the stage the rows are read from (an ``AdapterSpec.stages`` entry; None for a one-stage
+            backbone).
 
     Returns:
         True when done. Default: tensors of equal shape are copied and an output layer with fewer rows
         takes the leading rows (its first steps, for outputs laid out step by step).
+    """
+
+
+@hookspec(firstresult=True)
+def fsn_decoder_call(model: nn.Module, batch: Any, call: DecoderCall, captured: dict[str, Any],
+                     stage: str | None) -> DecoderCall:
+    """Build the call every sub-decoder of the bank receives, for a sub-decoder that needs more than the
+    backbone's decoder was called with (a stage after the decoder's: HPNet's refinement reads the map
+    encoder's output, the agent-history embeddings and the batch).
+
+    Args:
+        model: the backbone. batch: its batch.
+        call: the backbone decoder's captured call.
+        captured: name -> the recorded output of each ``AdapterSpec.captures`` module.
+        stage: the stage the rows are read from.
+
+    Returns:
+        The bank's :class:`~fsn_plugin.types.DecoderCall` for all N agents. Default (None): ``call``.
     """
 
 

@@ -90,13 +90,16 @@ def _check_inference(view: BackboneView, batch: Any) -> None:
     spec, model, hook = view.spec, view.model, view.manager.hook
     with view.observe() as recording:  # the whole forward: a repeated decoder call is refused here
         own = model(copy.copy(batch))
-    latent, call = view.captured(recording, batch)
-    output = view.decoder(*call.args, **call.kwargs)
+    latent, call = view.captured(recording, batch)  # call: the bank's
+    raw = recording["decoder"]
+    output = view.decoder(*raw.args, **raw.kwargs)
     post_processed = bool(hook.fsn_backbone_prediction.get_hookimpls())
     _require(post_processed or _close(own, output), "fsn_spec.decoder_path",
              f"re-running the captured call of {spec.decoder_path!r} must reproduce the model's own output "
              f"(the model returned {_describe(own)}, the decoder {_describe(output)}); a model that "
              "post-processes its decoder's output implements fsn_backbone_prediction")
+    if view.past_decoder:  # the bank's output form is the stage's: a warm-started sub-decoder for F makes one
+        output = _stage_output(view, call)
     _require(isinstance(latent, Tensor) and latent.dim() == 2 and latent.shape[1] == spec.latent_dim,
              "fsn_latent" if hook.fsn_latent.get_hookimpls() else "fsn_spec.latent_path",
              f"the latent must be [N, D={spec.latent_dim}], got {_describe(latent)}")
@@ -115,8 +118,12 @@ def _check_inference(view: BackboneView, batch: Any) -> None:
     _require(pred.scores == spec.mode_scores, "fsn_prediction", f"Prediction(scores={pred.scores!r}) but the spec "
              f"declares mode_scores={spec.mode_scores!r}")
     if post_processed:  # its scores may be of another kind (HPNet: probabilities after refinement only)
-        _check_prediction(hook.fsn_backbone_prediction(model=model, batch=batch, output=own), "fsn_backbone_prediction",
-                          n, spec.future_steps, spec)
+        own_pred = hook.fsn_backbone_prediction(model=model, batch=batch, output=own)
+        _check_prediction(own_pred, "fsn_backbone_prediction", n, spec.future_steps, spec)
+        _require(not view.past_decoder or _close(pred.traj, own_pred.traj, atol=1e-4), "fsn_warm_start",
+                 f"at stage {view.stage!r} a sub-decoder for F steps, warm-started from the backbone and called as "
+                 "fsn_decoder_call builds, must reproduce the model's prediction (fsn_backbone_prediction; largest "
+                 f"difference {_gap(pred.traj, own_pred.traj):.3g} m)")
     if view.at_decoder:  # the baselines of a multi-stage backbone read at its decoder's stage
         _check_prediction(view.backbone_prediction(batch), "fsn_prediction", n, spec.future_steps, spec)
     some = torch.arange(0, n, 2, device=latent.device)
@@ -146,9 +153,23 @@ def _check_prediction(pred: Any, hook: str, n: int, steps: int, spec) -> None:
                  hook, "mode_scores='probs' but the scores of an agent do not sum to 1")
 
 
+def _stage_output(view: BackboneView, call) -> Any:
+    """The output of a sub-decoder for F steps, warm-started, on the bank's ``call`` (at a stage past the
+    decoder's, the form every sub-decoder's output has)."""
+    steps = view.spec.future_steps
+    decoder = view.build_decoder(steps).to(next(view.model.parameters()).device).train(view.model.training)
+    view.warm_start(decoder, steps)
+    try:
+        return decoder(*call.args, **call.kwargs)
+    except Exception as error:
+        raise AdapterCheckError("fsn_decoder_call", f"a sub-decoder for F steps fails on the call built for it "
+                                f"({type(error).__name__}: {error})") from error
+
+
 def _check_bank_decoders(view: BackboneView, call, batch: Any, index: Tensor, pred: Prediction) -> None:
-    """A sub-decoder built for fewer steps predicts them and, warm-started, the backbone's first steps; one
-    built for F and warm-started reproduces the backbone's decoder; the KL feature is laid out agents first."""
+    """A sub-decoder built for fewer steps predicts them and, warm-started, the backbone's first steps (at the
+    decoder's stage: a later stage's refinement reads the whole proposal); one built for F and warm-started
+    reproduces the backbone's decoder; the KL feature is laid out agents first."""
     spec, n = view.spec, len(index)
     short = max(1, spec.future_steps // 3)
     warm_hook = "fsn_warm_start" if view.manager.hook.fsn_warm_start.get_hookimpls() else "fsn_build_decoder"
@@ -158,7 +179,7 @@ def _check_bank_decoders(view: BackboneView, call, batch: Any, index: Tensor, pr
              f"a decoder built for {short} steps must predict {short} steps, got {_shape(shorter.traj)}")
     view.warm_start(decoder, short)
     shorter = view.prediction(batch, decoder(*call.args, **call.kwargs), index)
-    _require(_close(shorter.traj, pred.traj[:, :, :short], atol=1e-4), warm_hook,
+    _require(view.past_decoder or _close(shorter.traj, pred.traj[:, :, :short], atol=1e-4), warm_hook,
              f"a sub-decoder for {short} steps, warm-started from the backbone, must reproduce the backbone's "
              f"first {short} steps (largest difference {_gap(shorter.traj, pred.traj[:, :, :short]):.3g} m)")
     full = view.build_decoder(spec.future_steps).to(index.device).eval()
@@ -188,8 +209,16 @@ def _check_bank_decoders(view: BackboneView, call, batch: Any, index: Tensor, pr
              f"the KL feature laid out agents first must be [N={n}, ..., D], got {_describe(features)}")
 
 
+def _bank_output(view: BackboneView, batch: Any) -> tuple[Any, Tensor]:
+    """A decoder output of the bank's form for every agent of ``batch``, and the agents [N]."""
+    if not view.past_decoder:
+        return view.decoder_output(batch)
+    latent, call = view.encode(batch)
+    return _stage_output(view, call), torch.arange(latent.shape[0], device=latent.device)
+
+
 def _check_loss(view: BackboneView, batch: Any) -> None:
-    terms = view.loss(batch, *view.decoder_output(batch), view.spec.future_steps)
+    terms = view.loss(batch, *_bank_output(view, batch), view.spec.future_steps)
     _check_terms(terms, "fsn_loss")
     hook = view.manager.hook
     if hook.fsn_backbone_loss.get_hookimpls():
@@ -226,7 +255,7 @@ def _check_frames(view: BackboneView, batch: Any) -> None:
     model that trains well but evaluates poorly on its own training data fails here."""
     steps = view.spec.future_steps
     with torch.no_grad():
-        output, index = view.decoder_output(batch)
+        output, index = _bank_output(view, batch)
     leaves: list[Tensor] = []
     fitted = _free(output, leaves)
     # sign descent: every coordinate moves by the step whatever its gradient's scale (a mean over thousands

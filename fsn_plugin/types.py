@@ -1,7 +1,8 @@
 """The few data types that cross the boundary between the toolkit and an adapter."""
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, NamedTuple
 
 import torch
@@ -31,10 +32,17 @@ class AdapterSpec:
         mode_scores: what ``Prediction.logits`` of ``fsn_prediction`` holds: ``logits`` (softmax gives the probabilities),
             ``probs`` (already probabilities) or ``none`` (no mode scores: uniform).
         stages: a multi-stage backbone's prediction stages that every row (IT, IR, IR+ft, FSN, the labels)
-            can be read from, the first the decoder's (HPNet: ``("propose",)``). At the decoder's stage the
-            baselines are the decoder's output (``fsn_prediction``, trained with ``fsn_loss``) and the
-            forward ends at the decoder: what follows it is neither run nor trained. Empty (the default): a
-            one-stage backbone, its baselines read from its forward's output.
+            can be read from, the first the decoder's (HPNet: ``("propose", "refine")``); the adapter's
+            hooks get the chosen one as ``stage``. At the decoder's stage the baselines are the decoder's
+            output (``fsn_prediction``, trained with ``fsn_loss``) and the forward ends at the decoder: what
+            follows it is neither run nor trained. At a later stage the baselines are the model's output
+            (``fsn_backbone_prediction``) and each sub-decoder covers the stages up to it, called as
+            ``fsn_decoder_call`` builds. Empty (the default): a one-stage backbone, its baselines read from
+            its forward's output.
+        captures: name -> dotted path of submodules whose forward output is recorded beside the decoder
+            call and handed to ``fsn_decoder_call`` as ``captured[name]`` (HPNet's refinement: the map
+            encoder's output and the agent-history embeddings). Each must run once per forward, before the
+            decoder.
     """
 
     latent_path: str
@@ -48,6 +56,7 @@ class AdapterSpec:
     agent_separable: bool = True
     mode_scores: str = "logits"
     stages: tuple[str, ...] = ()
+    captures: Mapping[str, str] = field(default_factory=dict)
 
 
 class DecoderCall(NamedTuple):

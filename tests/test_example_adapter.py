@@ -45,7 +45,7 @@ def test_check_adapter_catches_a_loss_and_an_evaluation_in_different_frames(exam
 
 
 def test_spec_names_real_submodules(manager, example_model):
-    spec = manager.hook.fsn_spec(model=example_model)
+    spec = manager.hook.fsn_spec(model=example_model, stage=None)
     assert example_model.get_submodule(spec.latent_path) is example_model.encoder
     assert example_model.get_submodule(spec.decoder_path) is example_model.decoder
     assert (spec.latent_dim, spec.future_steps, spec.num_modes) == (64, 30, 6)
@@ -57,7 +57,7 @@ def test_prediction_and_targets_share_the_scene_frame(manager, example_model, ex
     n = len(target.future)
     output = (example_batch.fut.unsqueeze(1).repeat(1, 6, 1, 1), torch.zeros(n, 6))
     pred = manager.hook.fsn_prediction(model=example_model, batch=example_batch, output=output,
-                                       index=torch.arange(n))
+                                       index=torch.arange(n), stage=None)
     valid = target.valid
     assert torch.allclose(pred.traj[:, 0][valid], target.future[valid], atol=1e-4)
     assert target.eval_mask.sum() == 6 and target.scene.max() == 5  # one focal agent per scene
@@ -70,18 +70,18 @@ def test_loss_is_zero_for_a_perfect_mode_and_positive_otherwise(manager, example
     logits = torch.zeros(n, 6)
     logits[:, 0] = 20.0
     terms = manager.hook.fsn_loss(model=example_model, batch=example_batch, output=(perfect, logits),
-                                  index=torch.arange(n), horizon=30)
+                                  index=torch.arange(n), horizon=30, stage=None)
     assert terms["reg"].item() == pytest.approx(0.0, abs=1e-6) and terms["cls"].item() < 1e-6
     shifted = manager.hook.fsn_loss(model=example_model, batch=example_batch, output=(perfect[:, :, :10] + 1.0, logits),
-                                    index=torch.arange(n), horizon=10)
+                                    index=torch.arange(n), horizon=10, stage=None)
     assert shifted["reg"].item() > 0.4
 
 
 def test_select_agents_and_build_decoder(manager, example_model):
     call = DecoderCall((), {"latent": torch.randn(5, 64)})
-    picked = manager.hook.fsn_select_agents(model=example_model, call=call, index=torch.tensor([4, 1]))
+    picked = manager.hook.fsn_select_agents(model=example_model, call=call, index=torch.tensor([4, 1]), stage=None)
     assert torch.equal(picked.kwargs["latent"], call.kwargs["latent"][[4, 1]])
-    decoder = manager.hook.fsn_build_decoder(model=example_model, horizon=12)
+    decoder = manager.hook.fsn_build_decoder(model=example_model, horizon=12, stage=None)
     traj, logits = decoder(**call.kwargs)
     assert traj.shape == (5, 6, 12, 2) and logits.shape == (5, 6)
 

@@ -100,10 +100,10 @@ def test_adapter_conformance_and_target_frame(hivt_batch):
     local, valid = agent_frame_future(hivt_batch, index, 30)
     y_hat = torch.cat([local, torch.ones_like(local)], -1).unsqueeze(0).repeat(6, 1, 1, 1)
     pred = manager.hook.fsn_prediction(model=model, batch=hivt_batch, output=(y_hat, torch.zeros(len(index), 6)),
-                                       index=index)
+                                       index=index, stage=None)
     assert torch.allclose(pred.traj[:, 0][valid], target.future[valid], atol=1e-4)
     terms = manager.hook.fsn_loss(model=model, batch=hivt_batch, output=(y_hat, torch.zeros(len(index), 6)),
-                                  index=index, horizon=30)
+                                  index=index, horizon=30, stage=None)
     assert terms["reg"].item() == pytest.approx(float(np.log(2)), abs=1e-5)  # |error| = 0, scale 1: log 2
     assert terms["cls"].item() == pytest.approx(float(np.log(6)), abs=1e-5)  # six equal modes
 

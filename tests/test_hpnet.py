@@ -335,26 +335,31 @@ def test_official_and_ours_give_the_same_outputs_and_loss(official_repo, variant
           f"float64 {max(differences):.2e}")
 
 
+@pytest.mark.parametrize("stage", ["propose", "refine"])
 @pytest.mark.parametrize("variant", ["argoverse", "interaction"])
-def test_fsn_through_the_adapter_on_the_official_model_equals_ours(official_repo, variant, av1_batch,
+def test_fsn_through_the_adapter_on_the_official_model_equals_ours(official_repo, variant, stage, av1_batch,
                                                                    interaction_batch):
-    # the adapter serves the authors' LightningModule as it is: check_adapter passes, and FSN retrofitted
-    # onto it and onto ours (same perturbed weights, same bank) gives the same rows, baselines and losses
+    # the adapter serves the authors' LightningModule as it is, at both stages: check_adapter passes (at
+    # refine: the warm bank at F reproduces the official refined output), and FSN retrofitted onto it and
+    # onto ours (same perturbed weights, same bank) gives the same rows, baselines and losses
     from fsn_hpnet.official import import_official, official_hparams
+    from fsn_plugin.plugins import AdapterManager
     from fsn_plugin.retrofit import retrofit
     from fsn_plugin.testing import check_adapter
+
+    adapter = AdapterManager("hpnet", stage=stage)
 
     narrow = av1_batch if variant == "argoverse" else interaction_batch
     torch.manual_seed(0)
     theirs = _perturbed(import_official(official_repo, variant).HPNet(**official_hparams(variant, hidden_dim=32)))
-    check_adapter("hpnet", theirs.eval(), narrow.clone())
+    check_adapter(adapter, theirs.eval(), narrow.clone())
     theirs, batch = theirs.double(), _double(narrow)
     ours = HPNet(variant, hidden_dim=32).double().eval()
     ours.load_state_dict(theirs.state_dict(), strict=True)
     fsn = {}
     for name, model in (("ours", ours), ("theirs", theirs)):
         torch.manual_seed(1)
-        fsn[name] = retrofit(model, "hpnet", horizons=(10, 20, 30)).double().eval()
+        fsn[name] = retrofit(model, adapter, horizons=(10, 20, 30)).double().eval()
         fsn[name].fsn.warm_start_bank()
     with torch.no_grad():
         out = {name: f(batch.clone(), horizon=torch.tensor([10, 20, 30] * 40)[: len(batch["agent"]["position"])])
@@ -369,7 +374,7 @@ def test_fsn_through_the_adapter_on_the_official_model_equals_ours(official_repo
         assert torch.allclose(loss["ours"], loss["theirs"], rtol=1e-9)
         own = {name: f.fsn.backbone.training_loss(batch.clone(), 30)["total"] for name, f in fsn.items()}
         assert torch.allclose(own["ours"], own["theirs"], rtol=1e-9)
-    print(f"FSN-HPNet-{variant}, official vs ours (float64, perturbed weights): rows {gap:.2e}")
+    print(f"FSN-HPNet-{variant} at {stage}, official vs ours (float64, perturbed weights): rows {gap:.2e}")
 
 
 def test_step_benchmark_and_edge_counts(official_repo, av1_scenes, av1_batch):

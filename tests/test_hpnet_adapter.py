@@ -176,3 +176,120 @@ def test_interaction_targets_carry_the_tracks_box_sizes(interaction, manager, re
     scenes = InteractionReader(source, location="TestScenarioForScripts").read(source / "vehicle_tracks_000.csv").scenes
     recorded = {round(float(v), 3) for scene in scenes[:2] for v in scene.size[:, 0] if v == v}
     assert {round(float(v), 3) for v in target.size[cars, 0]} <= recorded
+
+
+# ------------------------------------------------------------------ stage "refine": the bank covers both stages
+
+REFINE = AdapterManager("hpnet", stage="refine")
+
+
+@pytest.mark.parametrize("variant", ["argoverse", "interaction"])
+def test_the_refine_stage_passes_check_adapter(variant, av1, interaction):
+    # check_adapter at a stage past the decoder's: a warm-started sub-decoder for F on the call
+    # fsn_decoder_call builds reproduces the model's refined prediction
+    check_adapter(REFINE, model(variant), av1 if variant == "argoverse" else interaction)
+
+
+@pytest.mark.parametrize("variant", ["argoverse", "interaction"])
+def test_at_refine_every_row_is_refined_and_a_shorter_bank_entry_starts_from_the_proposals_first_steps(
+        variant, av1, interaction):
+    batch = av1 if variant == "argoverse" else interaction
+    net = model(variant)
+    fsn = retrofit(net, REFINE, HORIZONS).eval()
+    fsn.fsn.warm_start_bank()
+    view = fsn.fsn.backbone
+    assert view.stage == "refine" and view.past_decoder and not view.spec.agent_separable
+    with torch.no_grad():
+        own = net(batch)
+        baseline = view.backbone_prediction(batch)
+        latent, call = view.encode(batch)
+        everyone = torch.arange(len(latent))
+        groups = {h: fsn.fsn.bank.run(h, call, everyone).output for h in HORIZONS}
+        full = fsn(batch, horizon=30).prediction
+    torch.testing.assert_close(baseline.traj, own[1][:, -1])  # IR's row: the refined output
+    torch.testing.assert_close(full.traj, own[1][:, -1], atol=1e-4, rtol=1e-4)  # the bank at F: the model's
+    if variant == "argoverse":
+        torch.testing.assert_close(full.probs, own[2][:, -1], atol=1e-5, rtol=1e-5)
+    for h in (10, 20):  # its own refinement (anchor at h // 2) over h steps, from the proposal's first h steps
+        proposal, refined = groups[h][0], groups[h][1]
+        assert refined.shape == own[1].shape[:3] + (h, 2)
+        torch.testing.assert_close(proposal, own[0][..., :h, :], atol=1e-4, rtol=1e-4)
+        assert not torch.allclose(refined, own[1][..., :h, :], atol=1e-3)
+
+
+@pytest.mark.parametrize("stage", ["propose", "refine"])
+@pytest.mark.parametrize("variant", ["argoverse", "interaction"])
+def test_fsns_loss_at_f_on_a_warm_bank_is_hpnets_own_loss_of_that_stage(stage, variant, av1, interaction_pairs):
+    # INTERACTION's pairs have several agents to predict per scene: HPNet's joint mode per scene decides
+    batch = av1 if variant == "argoverse" else interaction_pairs
+    net = model(variant)
+    fsn = retrofit(net, AdapterManager("hpnet", stage=stage), HORIZONS)
+    fsn.fsn.warm_start_bank()
+    view = fsn.fsn.backbone
+    latent, call = view.encode(batch)
+    everyone = torch.arange(len(latent))
+    terms = view.loss(batch, fsn.fsn.bank.run(30, call, everyone).output, everyone, 30)
+    own = net.loss(batch)
+    expected = own["propose"] + (own["refine"] if stage == "refine" else 0.0)
+    torch.testing.assert_close(terms["reg"], expected, atol=1e-5, rtol=1e-5)
+    if stage == "refine" and variant == "argoverse":
+        torch.testing.assert_close(terms["cls"], own["prob"], atol=1e-5, rtol=1e-5)
+    else:
+        assert terms["cls"] == 0
+
+
+def test_at_refine_fsn_trains_its_heads_and_the_shared_refinement_but_not_the_backbones_own_heads(av1):
+    net = model("argoverse")
+    fsn = retrofit(net, REFINE, HORIZONS)  # fresh heads: a warm start would give every entry one feature (KL 0)
+    labels = torch.tensor(HORIZONS)[torch.arange(av1["agent"].num_nodes) % 3]
+    fsn.prepare_training(batch=av1, labels=labels, route="all", lambda_kl=0.5)
+    frozen = {name for name, p in net.Backbone.named_parameters() if not p.requires_grad}
+    assert {name.split(".")[0] for name in frozen} == {"traj_propose", "proposal_to_anchor", "traj_refine",
+                                                       "prob_decoder"}  # the bank's own heads replace them
+    assert all(p.requires_grad for name, p in net.Backbone.named_parameters() if name.startswith("n2n_a_attn"))
+    terms = fsn(av1, labels=labels, mode="loss", route="all", lambda_kl=0.5)
+    terms["total"].backward()
+    assert terms["cls"] > 0 and terms["kl"] > 0
+    for decoder in fsn.fsn.bank.decoders.values():
+        assert decoder.traj_refine.mlp[3].weight.grad is not None and decoder.prob_decoder.mlp[3].weight.grad is not None
+    assert net.Backbone.n2n_s_attn_layers[0].q.weight.grad is not None  # the shared refinement trains
+    assert not any(n.startswith("fsn.bank") and "n2n" in n for n, _ in fsn.named_parameters())  # shared, not copied
+
+
+def test_hpnet_refuses_an_unknown_stage():
+    from fsn_plugin.plugins import PluginError
+
+    with pytest.raises(PluginError, match="stage 'final'.*its stages: propose, refine"):
+        retrofit(model("argoverse"), AdapterManager("hpnet", stage="final"), HORIZONS)
+
+
+def test_the_refine_stage_trains_and_evaluates_through_the_cli(synthetic_data, tmp_path):
+    # fsn run then fsn eval on the val split: the same per-agent numbers (the propose stage runs through the
+    # CLI in test_gpu_check's quick protocol run)
+    stage = "refine"
+    import json
+
+    import numpy as np
+    import yaml
+    from test_protocol import fsn, tiny_config
+
+    config = tiny_config(synthetic_data, tmp_path, name=stage, train={"epochs": 1, "batch_size": 8},
+                         apm={"epochs": 1}, fsn={"epochs": 1}, ablation={"scores": ["frechet"], "kl": [True]},
+                         output={"plots": False, "scene_figures": 0})
+    settings = yaml.safe_load(config.read_text())
+    settings["data"].update(max_train=16, max_val=4)
+    settings["converge"] = {"dev_fraction": 0.25}
+    settings.update(adapter="hpnet", model={"hidden_dim": 16, "num_heads": 2}, seeds=[0], backbone_stage=stage)
+    settings["horizons"] = {"table": [10, 30], "it": [10], "labels": [10, 30], "bank": [10, 30]}
+    config.write_text(yaml.safe_dump(settings))
+    done = fsn("run", config, "--quiet")
+    assert done.returncode == 0, done.stderr
+    run = tmp_path / stage
+    again = fsn("eval", run, "--data", synthetic_data / "val" / "data", "--map-dir", synthetic_data / "map_files",
+                "--name", "again", "--quiet")
+    assert again.returncode == 0, again.stderr
+    own, evaluated = np.load(run / "per_agent.npz"), np.load(run / "eval-again" / "per_agent.npz")
+    assert sorted(own.files) == sorted(evaluated.files) and any("FSN" in name for name in own.files)
+    for name in set(own.files) - {"sample", "group"}:  # the run scored the first 4 val scenes, fsn eval all 40
+        assert np.array_equal(own[name], evaluated[name][: len(own[name])], equal_nan=True), name
+    assert json.loads((run / "manifest.json").read_text())["config"]["backbone_stage"] == stage

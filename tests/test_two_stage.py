@@ -1,13 +1,17 @@
 """Contract v2 on a two-stage model shaped like HPNet (adapters/fsn_example/two_stage.py): tokens reduced to
-the latent, a decoder that attends across agents, probabilities, a post-processed output, its own warm start."""
+the latent, a decoder that attends across agents, probabilities, a post-processed output, its own warm start,
+and two stages: rows from the proposals, or from a bank that covers the refinement too (fsn_decoder_call)."""
 import copy
 import dataclasses
 
 import pytest
 import torch
 
+from fsn_example.plugin import to_scene_frame
 from fsn_example.two_stage import TwoStageAdapter, TwoStageNet
 from fsn_plugin.hookspecs import hookimpl
+from fsn_plugin.plugins import AdapterManager, PluginError
+from fsn_plugin.types import DecoderCall
 from fsn_plugin.retrofit import retrofit
 from fsn_plugin.testing import AdapterCheckError, check_adapter
 
@@ -27,14 +31,14 @@ def test_the_two_stage_adapter_passes_check_adapter(model, example_batch):
 def test_a_cross_agent_decoder_declared_separable_is_caught(model, example_batch):
     class Separable(TwoStageAdapter):
         @hookimpl
-        def fsn_spec(self, model):
-            return dataclasses.replace(TwoStageAdapter.fsn_spec(self, model), agent_separable=True)
+        def fsn_spec(self, model, stage):
+            return dataclasses.replace(TwoStageAdapter.fsn_spec(self, model, stage), agent_separable=True)
 
     with pytest.raises(AdapterCheckError, match="fsn_select_agents: the decoder on a selection"):
         check_adapter(Separable(), model, example_batch)
 
 
-def test_baselines_come_from_the_models_forward_and_fsn_rows_from_the_bank(model, example_batch):
+def test_at_propose_every_row_is_a_proposal(model, example_batch):
     fsn = retrofit(model, "example_two_stage", HORIZONS).eval()
     fsn.fsn.warm_start_bank()
     with torch.no_grad():
@@ -44,15 +48,61 @@ def test_baselines_come_from_the_models_forward_and_fsn_rows_from_the_bank(model
         mixed = fsn(example_batch, horizon=routed)
         fixed = {h: fsn(example_batch, horizon=h) for h in HORIZONS}
     theta, origin = example_batch.theta, example_batch.origin
-    from fsn_example.plugin import to_scene_frame
-
-    torch.testing.assert_close(baseline.traj, to_scene_frame(own["refined"], theta, origin))
     proposal = to_scene_frame(own["proposal"], theta, origin)
+    torch.testing.assert_close(baseline.traj, proposal)  # the decoder's stage: IR's row is the proposal
     for h in HORIZONS:  # the warm-started sub-decoder for h reproduces the proposal's first h steps
         torch.testing.assert_close(fixed[h].prediction.traj[:, :, :h], proposal[:, :, :h], atol=1e-4, rtol=1e-4)
         rows = routed == h  # agents routed to h alone: the full call is run and their rows kept
         torch.testing.assert_close(mixed.prediction.traj[rows, :, :h], fixed[h].prediction.traj[rows, :, :h])
     torch.testing.assert_close(mixed.prediction.probs, own["probs"], atol=1e-5, rtol=1e-5)
+
+
+REFINE = AdapterManager("example_two_stage", stage="refine")
+
+
+def test_the_refine_stage_passes_check_adapter(model, example_batch):
+    check_adapter(REFINE, model, example_batch)
+
+
+def test_at_refine_every_row_is_refined_by_a_bank_that_covers_both_stages(model, example_batch):
+    fsn = retrofit(model, REFINE, HORIZONS).eval()
+    fsn.fsn.warm_start_bank()
+    with torch.no_grad():
+        own = model(example_batch)
+        baseline = fsn.fsn.backbone.backbone_prediction(example_batch)
+        fixed = {h: fsn(example_batch, horizon=h) for h in HORIZONS}
+    theta, origin = example_batch.theta, example_batch.origin
+    refined = to_scene_frame(own["refined"], theta, origin)
+    torch.testing.assert_close(baseline.traj, refined)
+    torch.testing.assert_close(fixed[30].prediction.traj, refined, atol=1e-4, rtol=1e-4)  # at F: the model's
+    for h in (10, 20):  # its own refinement over h steps, of a proposal whose first h steps are the backbone's
+        group = fixed[h].groups[0].output
+        torch.testing.assert_close(group["proposal"], own["proposal"][:, :, :h], atol=1e-4, rtol=1e-4)
+        assert group["refined"].shape[2] == h and not torch.allclose(group["refined"], own["refined"][:, :, :h], atol=1e-3)
+
+
+def test_check_adapter_names_fsn_decoder_call_when_it_is_missing_or_builds_a_wrong_call(model, example_batch):
+    class Missing(TwoStageAdapter):
+        fsn_decoder_call = None
+
+    with pytest.raises(PluginError, match="captures are handed to the fsn_decoder_call hook"):
+        check_adapter(AdapterManager(Missing(), stage="refine"), model, example_batch)
+
+    class WrongContext(TwoStageAdapter):
+        @hookimpl
+        def fsn_decoder_call(self, model, batch, call, captured, stage):
+            return DecoderCall(call.args, {"context": captured["context"][:, :5]})  # [N, 5], not [N, D]
+
+    with pytest.raises(AdapterCheckError, match="fsn_decoder_call: a sub-decoder for F steps fails on the call"):
+        check_adapter(AdapterManager(WrongContext(), stage="refine"), model, example_batch)
+
+    class NotACall(TwoStageAdapter):
+        @hookimpl
+        def fsn_decoder_call(self, model, batch, call, captured, stage):
+            return {"context": captured["context"]}
+
+    with pytest.raises(PluginError, match="fsn_decoder_call: must return a DecoderCall, got dict"):
+        check_adapter(AdapterManager(NotACall(), stage="refine"), model, example_batch)
 
 
 def test_without_its_warm_start_the_short_decoders_would_not_reproduce_the_proposal(model, example_batch, monkeypatch):
@@ -66,10 +116,10 @@ def test_without_its_warm_start_the_short_decoders_would_not_reproduce_the_propo
 
 
 def test_training_goes_through_the_models_own_loss_and_fsns(model, example_batch):
-    fsn = retrofit(model.train(), "example_two_stage", HORIZONS)
+    fsn = retrofit(model.train(), REFINE, HORIZONS)
     own = fsn.fsn.backbone.training_loss(example_batch, 30)
     own["total"].backward()
-    assert model.refine[1].weight.grad is not None  # the refinement stage trains with the backbone's loss
+    assert model.refine.offset.weight.grad is not None  # at refine the baselines train the refinement too
     labels = torch.tensor(HORIZONS)[torch.arange(example_batch.num_nodes) % 3]
     by_label = fsn(example_batch, labels=labels, mode="loss", route="label", lambda_kl=0.5)
     every = fsn(example_batch, labels=labels, mode="loss", route="all", lambda_kl=0.5)
@@ -80,8 +130,8 @@ def test_training_goes_through_the_models_own_loss_and_fsns(model, example_batch
 def test_mode_scores_must_match_what_the_prediction_holds(model, example_batch):
     class Undeclared(TwoStageAdapter):
         @hookimpl
-        def fsn_spec(self, model):
-            return dataclasses.replace(TwoStageAdapter.fsn_spec(self, model), mode_scores="logits")
+        def fsn_spec(self, model, stage):
+            return dataclasses.replace(TwoStageAdapter.fsn_spec(self, model, stage), mode_scores="logits")
 
     with pytest.raises(AdapterCheckError, match="fsn_prediction: Prediction\\(scores='probs'\\) but the spec declares"):
         check_adapter(Undeclared(), model, example_batch)

@@ -5,9 +5,13 @@ second worked example, for a model whose decoder is not a module returning the m
 - The decoder (``propose``) attends across the agents of a scene (not agent-separable), then predicts a
   proposal [N, K, f, 2] and mode probabilities [N, K] (probabilities, not logits). Its output layer is
   laid out coordinate-major (all x, then all y), so ``fsn_warm_start`` picks the rows of the first f steps.
-- The model refines the proposal (an offset predicted from the detached proposal: F is hard-wired there)
-  and returns a dict: the IT / IR baselines read it through ``fsn_backbone_prediction`` and train with
-  ``fsn_backbone_loss``; FSN's sub-decoders replace the proposal stage only.
+- The model refines the proposal (an offset predicted from the detached proposal and the agent's encoding:
+  F is hard-wired there) and returns a dict.
+- Two stages (``AdapterSpec.stages``). ``propose`` (the default): every row is a proposal; the baselines
+  are the decoder's output, trained with ``fsn_loss``, the forward ends at the decoder. ``refine``: every
+  row is refined; each sub-decoder (:class:`TwoStageDecoder`) is both stages for f steps, called with the
+  agents' encodings besides the decoder's arguments (``captures`` and ``fsn_decoder_call``); the
+  baselines read the model's output (``fsn_backbone_prediction``, trained with ``fsn_backbone_loss``).
 """
 from __future__ import annotations
 
@@ -58,6 +62,36 @@ class ProposalStage(nn.Module):
         return xy * POSITION_SCALE_M, self.score(hidden).squeeze(-1).softmax(-1)
 
 
+class Refinement(nn.Module):
+    """Proposals [N, K, f, 2] (agent frame, m) and the agents' encodings [N, D] -> refined proposals: the
+    detached proposal plus an offset predicted from it (laid out step by step) and the encoding."""
+
+    def __init__(self, dim: int, horizon: int) -> None:
+        super().__init__()
+        self.hidden = mlp(2 * horizon + dim, dim)  # input [x_1, y_1, ..., x_f, y_f, encoding]
+        self.offset = nn.Linear(dim, 2 * horizon)
+
+    def forward(self, proposal: Tensor, context: Tensor) -> Tensor:
+        proposal = proposal.detach()
+        n, k = proposal.shape[:2]
+        inputs = torch.cat([proposal.flatten(2) / POSITION_SCALE_M, context[:, None].expand(n, k, -1)], -1)
+        return proposal + self.offset(self.hidden(inputs)).view_as(proposal) * POSITION_SCALE_M
+
+
+class TwoStageDecoder(nn.Module):
+    """Both stages for f steps, a sub-decoder of the bank at stage ``refine``:
+    ``forward(tokens [N·K, D], scene [N], context [N, D])`` -> the model's output form for f steps."""
+
+    def __init__(self, dim: int, heads: int, horizon: int, num_modes: int) -> None:
+        super().__init__()
+        self.propose = ProposalStage(dim, heads, horizon, num_modes)
+        self.refine = Refinement(dim, horizon)
+
+    def forward(self, tokens: Tensor, scene: Tensor, context: Tensor) -> dict:
+        proposal, probs = self.propose(tokens, scene)
+        return {"proposal": proposal, "refined": self.refine(proposal, context), "probs": probs}
+
+
 class TwoStageNet(nn.Module):
     """``forward(batch) -> {"proposal" [N, K, F, 2], "refined" [N, K, F, 2], "probs" [N, K]}`` (agent frames)."""
 
@@ -68,41 +102,60 @@ class TwoStageNet(nn.Module):
         self.encoder = ExampleEncoder(dim, history, heads, social_radius_m)
         self.tokens = ModeTokens(dim, num_modes)
         self.propose = ProposalStage(dim, heads, horizon, num_modes)
-        self.refine = nn.Sequential(mlp(2 * horizon, dim), nn.Linear(dim, 2 * horizon))
+        self.refine = Refinement(dim, horizon)
 
     def forward(self, batch) -> dict:
-        tokens = self.tokens(self.encoder(batch))
+        context = self.encoder(batch)
+        tokens = self.tokens(context)
         scene = batch.batch if getattr(batch, "batch", None) is not None else torch.zeros_like(batch.theta, dtype=torch.long)
         proposal, probs = self.propose(tokens, scene)
-        offset = self.refine(proposal.detach().flatten(2) / POSITION_SCALE_M)
-        refined = proposal.detach() + offset.view_as(proposal) * POSITION_SCALE_M
-        return {"proposal": proposal, "refined": refined, "probs": probs}
+        return {"proposal": proposal, "refined": self.refine(proposal, context), "probs": probs}
 
 
-def _best_mode_terms(traj: Tensor, future: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Per-agent best mode (summed L2 over valid steps) and its SmoothL1 regression; traj [n, K, f, 2]."""
-    l2 = ((traj - future[:, None]).norm(dim=-1) * valid[:, None]).sum(-1)
-    best = l2.argmin(1)
-    chosen = traj[torch.arange(len(traj)), best]
-    return best, F.smooth_l1_loss(chosen[valid], future[valid], reduction="none").sum(-1).mean(), valid.any(1)
+def _terms(output: dict, future: Tensor, valid: Tensor, refined: bool) -> dict:
+    """SmoothL1 of each agent's best proposal mode (summed L2 over valid steps), with ``refined`` that of the
+    refined trajectory of the same mode too, and the probabilities' cross-entropy with that mode; output
+    fields [n, K, f, 2] and [n, K] (agent frames), ``future`` [n, f, 2], ``valid`` [n, f]."""
+    proposal, probs = output["proposal"], output["probs"]
+    if not bool(valid.any()):
+        zero = proposal.sum() * 0.0
+        return {"reg": zero, "cls": zero}
+    best = ((proposal - future[:, None]).norm(dim=-1) * valid[:, None]).sum(-1).argmin(1)
+    rows = torch.arange(len(best), device=best.device)
+    chosen = [proposal] + ([output["refined"]] if refined else [])
+    reg = sum(F.smooth_l1_loss(traj[rows, best][valid], future[valid], reduction="none").sum(-1).mean() for traj in chosen)
+    has = valid.any(1)
+    return {"reg": reg, "cls": F.nll_loss(probs[has].clamp(min=1e-9).log(), best[has]),
+            "counts": {"reg": valid.sum(), "cls": has.sum()}}
 
 
 class TwoStageAdapter(ExampleAdapter):
     """The contract-v2 hooks on top of the example adapter (same batch, frames, targets and transform)."""
 
     @hookimpl
-    def fsn_spec(self, model):
-        return AdapterSpec(latent_path="tokens", decoder_path="propose", feature_path="hidden",
-                           latent_dim=model.dim, future_steps=model.horizon, num_modes=model.num_modes,
-                           agent_separable=False, mode_scores="probs")
+    def fsn_spec(self, model, stage):
+        refining = stage == "refine"
+        return AdapterSpec(latent_path="tokens", decoder_path="propose", feature_path="propose.hidden" if refining
+                           else "hidden", latent_dim=model.dim, future_steps=model.horizon,
+                           num_modes=model.num_modes, agent_separable=False, mode_scores="probs",
+                           stages=("propose", "refine"), captures={"context": "encoder"} if refining else {})
 
     @hookimpl
     def fsn_latent(self, model, batch, captured):
         return captured.view(-1, model.num_modes, model.dim).mean(1)
 
     @hookimpl
-    def fsn_build_decoder(self, model, horizon):
-        return ProposalStage(model.dim, model.propose.interact.num_heads, horizon, model.num_modes)
+    def fsn_decoder_call(self, model, batch, call, captured, stage):
+        if stage != "refine":
+            return None
+        return DecoderCall(call.args, {"context": captured["context"]})
+
+    @hookimpl
+    def fsn_build_decoder(self, model, horizon, stage):
+        heads = model.propose.interact.num_heads
+        if stage == "refine":
+            return TwoStageDecoder(model.dim, heads, horizon, model.num_modes)
+        return ProposalStage(model.dim, heads, horizon, model.num_modes)
 
     @hookimpl
     def fsn_select_agents(self, model, call, index):
@@ -112,27 +165,39 @@ class TwoStageAdapter(ExampleAdapter):
 
     @hookimpl
     def fsn_select_output(self, model, output, index):
+        if isinstance(output, dict):
+            return {key: value[index] for key, value in output.items()}
         proposal, probs = output
         return proposal[index], probs[index]
 
     @hookimpl
-    def fsn_warm_start(self, model, decoder, horizon):
+    def fsn_warm_start(self, model, decoder, horizon, stage):
+        """The proposal head's rows of the first f steps ([x_1..x_F, y_1..y_F] -> [x_1..x_f, y_1..y_f]); at
+        ``refine`` also the refinement's: its input columns of the first f steps and the encoding, its
+        offset's rows of the first f steps (both laid out step by step)."""
+        steps = model.horizon
+        proposal = decoder.propose if stage == "refine" else decoder
         source = model.propose.state_dict()
-        weights = decoder.state_dict()
-        for key, value in weights.items():
-            if key.startswith("traj."):  # rows [x_1..x_F, y_1..y_F] -> [x_1..x_f, y_1..y_f]
-                full = source[key].view(2, model.horizon, *value.shape[1:])
-                value.copy_(full[:, :horizon].reshape(value.shape))
+        for key, value in proposal.state_dict().items():
+            if key.startswith("traj."):
+                value.copy_(source[key].view(2, steps, *value.shape[1:])[:, :horizon].reshape(value.shape))
             else:
                 value.copy_(source[key])
+        if stage == "refine":
+            first, offset = model.refine.hidden[0], model.refine.offset
+            hidden = decoder.refine.hidden
+            hidden[0].weight.copy_(torch.cat([first.weight[:, : 2 * horizon], first.weight[:, 2 * steps:]], 1))
+            hidden[0].bias.copy_(first.bias)
+            hidden[1].load_state_dict(model.refine.hidden[1].state_dict())
+            decoder.refine.offset.weight.copy_(offset.weight[: 2 * horizon])
+            decoder.refine.offset.bias.copy_(offset.bias[: 2 * horizon])
         return True
 
     @hookimpl
-    def fsn_prediction(self, model, batch, output, index):
-        proposal, probs = output
-        scene = to_scene_frame(proposal, batch.theta[index], batch.origin[index])
-        return Prediction(scene, probs, torch.full((len(index),), proposal.shape[2], device=probs.device),
-                          scores="probs")
+    def fsn_prediction(self, model, batch, output, index, stage):
+        traj, probs = (output["refined"], output["probs"]) if stage == "refine" else output
+        scene = to_scene_frame(traj, batch.theta[index], batch.origin[index])
+        return Prediction(scene, probs, torch.full((len(index),), traj.shape[2], device=probs.device), scores="probs")
 
     @hookimpl
     def fsn_backbone_prediction(self, model, batch, output):
@@ -142,27 +207,14 @@ class TwoStageAdapter(ExampleAdapter):
                           scores="probs")
 
     @hookimpl
-    def fsn_loss(self, model, batch, output, index, horizon):
-        proposal, probs = output
-        future, valid = batch.fut[index, :horizon], batch.fut_valid[index, :horizon]
-        if not bool(valid.any()):
-            zero = proposal.sum() * 0.0
-            return {"reg": zero, "cls": zero}
-        best, reg, has = _best_mode_terms(proposal, future, valid)
-        return {"reg": reg, "cls": F.nll_loss(probs[has].clamp(min=1e-9).log(), best[has]),
-                "counts": {"reg": valid.sum(), "cls": has.sum()}}
+    def fsn_loss(self, model, batch, output, index, horizon, stage):
+        if stage != "refine":
+            output = {"proposal": output[0], "probs": output[1]}
+        return _terms(output, batch.fut[index, :horizon], batch.fut_valid[index, :horizon], stage == "refine")
 
     @hookimpl
     def fsn_backbone_loss(self, model, batch, output, horizon):
-        future, valid = batch.fut[:, :horizon], batch.fut_valid[:, :horizon]
-        if not bool(valid.any()):
-            zero = output["proposal"].sum() * 0.0
-            return {"reg": zero, "cls": zero}
-        best, reg_proposal, has = _best_mode_terms(output["proposal"], future, valid)
-        chosen = output["refined"][torch.arange(len(best)), best]
-        reg_refined = F.smooth_l1_loss(chosen[valid], future[valid], reduction="none").sum(-1).mean()
-        cls = F.nll_loss(output["probs"][has].clamp(min=1e-9).log(), best[has])
-        return {"reg": reg_proposal + reg_refined, "cls": cls, "counts": {"reg": valid.sum(), "cls": has.sum()}}
+        return _terms(output, batch.fut[:, :horizon], batch.fut_valid[:, :horizon], refined=True)
 
     @hookimpl
     def fsn_build_model(self, options, horizon):

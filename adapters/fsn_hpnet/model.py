@@ -20,6 +20,7 @@ positions of the trajectory predicted at each historical step; the Argoverse var
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -350,7 +351,6 @@ class Backbone(nn.Module):
         self.traj_refine = TwoLayerMLP(D, D, num_future_steps * 2)
         if variant == "argoverse":
             self.prob_decoder = TwoLayerMLP(D, D, 1)
-            self.prob_norm = nn.Softmax(dim=-1)
         self.apply(init_weights)
 
     def _agent_input(self, agent, steps: int) -> Tensor:
@@ -362,37 +362,30 @@ class Backbone(nn.Module):
 
     def forward(self, data, l_embs: Tensor) -> tuple[Tensor, ...]:
         H, K, D, Fs = self.num_historical_steps, self.num_modes, self.hidden_dim, self.num_future_steps
-        agent, lane = data["agent"], data["lane"]
-        position = agent["position"][:, :H]  # [N, H, 2]
-        heading = agent["heading"][:, :H]  # [N, H]
-        valid = agent["visible_mask"][:, :H]  # [N, H]
-        N, device = position.shape[0], position.device
-        batch = _batch_of(agent, N, device)
-        lane_batch = _batch_of(lane, lane["position"].shape[0], device)
+        scene = scene_edges(self, data)
+        lane = data["lane"]
+        position, heading, valid = scene.position, scene.heading, scene.valid
+        N = position.shape[0]
         at_position, at_heading = position.reshape(-1, 2), heading.reshape(-1)
-        # The authors read an edge source's heading from the flattened heading by agent-step index a*H + t;
-        # INTERACTION headings have H + F steps per agent, so there it is not that step's heading. Kept as is.
-        source_heading = agent["heading"].reshape(-1)[: N * H]
-        t_embs = self.a_emb_layer(self._agent_input(agent, H)).reshape(-1, D)  # [N·H, D]
+        t_embs = self.a_emb_layer(self._agent_input(data["agent"], H)).reshape(-1, D)  # [N·H, D]
 
         # proposal stage: edges per (agent, step), shared by the K modes
-        t2m = window_pairs(valid, 0, self.pos_duration)
+        t2m, m2m_h = scene.t2m, scene.m2m_h
         t2m_embs = self.t2m_emb_layer(relation(
-            pick(at_position, t2m[0]), pick(at_position, t2m[1]), pick(source_heading, t2m[0]),
+            pick(at_position, t2m[0]), pick(at_position, t2m[1]), pick(scene.source_heading, t2m[0]),
             pick(at_heading, t2m[1]), (t2m[0] - t2m[1]).float()))
-        l2m = lane_slot_pairs(lane["position"], lane_batch, lane["visible_mask"], position, valid, batch, self.l2a_radius)
+        l2m = lane_slot_pairs(lane["position"], scene.lane_batch, lane["visible_mask"], position, valid, scene.batch,
+                              self.l2a_radius)
         l2m_embs = self.l2m_emb_layer(relation(
             pick(lane["position"], l2m[0]), pick(at_position, l2m[1]), pick(lane["heading"], l2m[0]),
             pick(at_heading, l2m[1])))
-        m2m_a = agent_slot_pairs(batch, position, valid, self.a2a_radius)
+        m2m_a = agent_slot_pairs(scene.batch, position, valid, self.a2a_radius)
         m2m_a_embs = self.m2m_a_emb_layer(relation(
             pick(at_position, m2m_a[0]), pick(at_position, m2m_a[1]), pick(at_heading, m2m_a[0]),
             pick(at_heading, m2m_a[1])))
-        m2m_h = window_pairs(valid, 1, self.pred_duration)
         m2m_h_embs = self.m2m_h_emb_layer(relation(
             pick(at_position, m2m_h[0]), pick(at_position, m2m_h[1]), pick(at_heading, m2m_h[0]),
             pick(at_heading, m2m_h[1]), (m2m_h[0] - m2m_h[1]).float()))
-        s2s = mode_pairs(valid.reshape(-1), K)
 
         modes = self.mode_tokens.weight.unsqueeze(0)  # [1, K, D]: the same for every (agent, step)
         m_embs = (self.t2m_attn_layer((t_embs, modes), t2m, t2m_embs, num_dst=N * H)
@@ -400,53 +393,120 @@ class Backbone(nn.Module):
         for i in range(self.num_attn_layers):
             m_embs = self.m2m_a_attn_layers[i](m_embs, m2m_a, m2m_a_embs)
             m_embs = self.m2m_h_attn_layers[i](m_embs, m2m_h, m2m_h_embs)
-            m_embs = self.m2m_s_attn_layers[i](m_embs.reshape(-1, D), s2s).view(N * H, K, D)
+            m_embs = self.m2m_s_attn_layers[i](m_embs.reshape(-1, D), scene.s2s).view(N * H, K, D)
         m_embs = m_embs.reshape(-1, D)  # [N·H·K, D]
-        traj_propose = self.traj_propose(m_embs).view(N, H, K, Fs, 2)
-        traj_propose = to_global(traj_propose, position[:, :, None].expand(N, H, K, 2),
-                                 heading[:, :, None].expand(N, H, K))
+        traj_propose = proposal_of(self.traj_propose(m_embs), scene)
+        traj_output, prob = refine(self, data, scene, t_embs, l_embs, traj_propose, self.proposal_to_anchor,
+                                   self.traj_refine, getattr(self, "prob_decoder", None))
+        return (traj_propose, traj_output) if prob is None else (traj_propose, traj_output, prob)
 
-        # refinement stage: every token from its detached proposal, seen from the proposal's midpoint
-        proposal = traj_propose.detach()
-        n_position = proposal[..., Fs // 2, :]  # [N, H, K, 2]
-        _, n_heading = polar(proposal[..., Fs // 2, :] - proposal[..., Fs // 2 - 1, :])
-        proposal = to_local(proposal - n_position.unsqueeze(-2), n_heading.unsqueeze(-1))
-        n_embs = self.proposal_to_anchor(proposal.reshape(-1, Fs * 2))  # [N·H·K, D]
-        tok_position, tok_heading = n_position.reshape(-1, 2), n_heading.reshape(-1)
 
-        t2n = per_mode(t2m, K, both=False)
-        t2n_embs = self.t2m_emb_layer(relation(
-            pick(at_position, t2n[0]), pick(tok_position, t2n[1]), pick(source_heading, t2n[0]),
-            pick(tok_heading, t2n[1]), (t2n[0] - torch.div(t2n[1], K, rounding_mode="floor")).float() - Fs // 2))
-        token_valid = valid[:, :, None].expand(N, H, K).reshape(N, H * K)
-        l2n = lane_slot_pairs(lane["position"], lane_batch, lane["visible_mask"], n_position.reshape(N, H * K, 2),
-                              token_valid, batch, self.l2a_radius)
-        l2n_embs = self.l2m_emb_layer(relation(
-            pick(lane["position"], l2n[0]), pick(tok_position, l2n[1]), pick(lane["heading"], l2n[0]),
-            pick(tok_heading, l2n[1])))
-        n2n_a = agent_slot_pairs(batch, n_position.reshape(N, H * K, 2), token_valid, self.a2a_radius)
-        n2n_a_embs = self.m2m_a_emb_layer(relation(
-            pick(tok_position, n2n_a[0]), pick(tok_position, n2n_a[1]), pick(tok_heading, n2n_a[0]),
-            pick(tok_heading, n2n_a[1])))
-        n2n_h = per_mode(m2m_h, K)
-        n2n_h_embs = self.m2m_h_emb_layer(relation(
-            pick(tok_position, n2n_h[0]), pick(tok_position, n2n_h[1]), pick(tok_heading, n2n_h[0]),
-            pick(tok_heading, n2n_h[1]), torch.div(n2n_h[0] - n2n_h[1], K, rounding_mode="floor").float()))
-        n2n_s_embs = self.m2m_s_emb_layer(relation(
-            pick(tok_position, s2s[0]), pick(tok_position, s2s[1]), pick(tok_heading, s2s[0]), pick(tok_heading, s2s[1])))
+class SceneEdges(NamedTuple):
+    """What both stages read of a batch: each agent's history (input frame) and the edges that do not
+    depend on a stage's tokens."""
 
-        n_embs = (self.t2n_attn_layer((t_embs, n_embs), t2n, t2n_embs)
-                  + self.l2n_attn_layer((l_embs, n_embs), l2n, l2n_embs))
-        for i in range(self.num_attn_layers):
-            n_embs = self.n2n_a_attn_layers[i](n_embs, n2n_a, n2n_a_embs)
-            n_embs = self.n2n_h_attn_layers[i](n_embs, n2n_h, n2n_h_embs)
-            n_embs = self.n2n_s_attn_layers[i](n_embs, s2s, n2n_s_embs)
-        traj_refine = self.traj_refine(n_embs).view(N, H, K, Fs, 2)
-        traj_output = to_global(proposal + traj_refine, n_position, n_heading)
-        if self.variant != "argoverse":
-            return traj_propose, traj_output
-        prob = self.prob_norm(self.prob_decoder(n_embs.detach()).view(N, H, K))
-        return traj_propose, traj_output, prob
+    position: Tensor  # [N, H, 2]
+    heading: Tensor  # [N, H]
+    valid: Tensor  # [N, H] bool
+    batch: Tensor  # [N] scene of each agent
+    lane_batch: Tensor  # [M] scene of each lane
+    source_heading: Tensor  # [N·H], see scene_edges
+    t2m: Tensor  # [2, E] (agent-step, agent-step) within pos_duration
+    m2m_h: Tensor  # [2, E] within pred_duration
+    s2s: Tensor  # [2, E] between the modes of one (agent, step)
+
+
+def windows(backbone: nn.Module) -> tuple[int, int]:
+    """(pos_duration, pred_duration) of this Backbone or an official one (INTERACTION's: ``duration``, both)."""
+    if hasattr(backbone, "pos_duration"):
+        return backbone.pos_duration, backbone.pred_duration
+    return backbone.duration, backbone.duration
+
+
+def scene_edges(backbone: nn.Module, data) -> SceneEdges:
+    """The :class:`SceneEdges` of ``data`` for ``backbone`` (this package's Backbone or an official one)."""
+    H, K = backbone.num_historical_steps, backbone.num_modes
+    agent, lane = data["agent"], data["lane"]
+    valid = agent["visible_mask"][:, :H]
+    N, device = valid.shape[0], valid.device
+    pos_duration, pred_duration = windows(backbone)
+    # The authors read an edge source's heading from the flattened heading by agent-step index a*H + t;
+    # INTERACTION headings have H + F steps per agent, so there it is not that step's heading. Kept as is.
+    return SceneEdges(agent["position"][:, :H], agent["heading"][:, :H], valid, _batch_of(agent, N, device),
+                      _batch_of(lane, lane["position"].shape[0], device), agent["heading"].reshape(-1)[: N * H],
+                      window_pairs(valid, 0, pos_duration), window_pairs(valid, 1, pred_duration),
+                      mode_pairs(valid.reshape(-1), K))
+
+
+def proposal_of(output: Tensor, scene: SceneEdges) -> Tensor:
+    """A proposal head's output [N·H·K, f·2] (frames of each agent and step) -> [N, H, K, f, 2] (input frame)."""
+    N, H = scene.valid.shape
+    traj = output.view(N, H, -1, output.shape[-1] // 2, 2)
+    K = traj.shape[2]
+    return to_global(traj, scene.position[:, :, None].expand(N, H, K, 2), scene.heading[:, :, None].expand(N, H, K))
+
+
+def refine(backbone: nn.Module, data, scene: SceneEdges, t_embs: Tensor, l_embs: Tensor, traj_propose: Tensor,
+           anchor: nn.Module, head: nn.Module, prob_head: nn.Module | None = None) -> tuple[Tensor, Tensor | None]:
+    """HPNet's refinement stage for proposals of f steps, with ``backbone``'s attentions and edge embeddings
+    and the given heads (the backbone's own for f = F: ``proposal_to_anchor``, ``traj_refine``,
+    ``prob_decoder``).
+
+    Every token starts from its detached proposal seen from the proposal's midpoint (step f // 2, heading from
+    step f // 2 - 1), and its history edges are timed from there.
+
+    Args:
+        t_embs: [N·H, D] agent-history embeddings (``a_emb_layer``'s output). l_embs: [M, D] lanes.
+        traj_propose: [N, H, K, f, 2] proposals, input frame.
+        anchor: [*, f·2] -> [*, D]. head: [*, D] -> [*, f·2]. prob_head: [*, D] -> [*, 1] or None.
+
+    Returns:
+        ``(traj_output [N, H, K, f, 2] in the input frame, prob [N, H, K] or None)``.
+    """
+    N, H, K, steps, _ = traj_propose.shape
+    D = backbone.hidden_dim
+    lane = data["lane"]
+    at_position, at_heading = scene.position.reshape(-1, 2), scene.heading.reshape(-1)
+    proposal = traj_propose.detach()
+    mid = steps // 2
+    n_position = proposal[..., mid, :]  # [N, H, K, 2]
+    _, n_heading = polar(proposal[..., mid, :] - proposal[..., mid - 1, :])
+    proposal = to_local(proposal - n_position.unsqueeze(-2), n_heading.unsqueeze(-1))
+    n_embs = anchor(proposal.reshape(-1, steps * 2))  # [N·H·K, D]
+    tok_position, tok_heading = n_position.reshape(-1, 2), n_heading.reshape(-1)
+
+    t2n = per_mode(scene.t2m, K, both=False)
+    t2n_embs = backbone.t2m_emb_layer(relation(
+        pick(at_position, t2n[0]), pick(tok_position, t2n[1]), pick(scene.source_heading, t2n[0]),
+        pick(tok_heading, t2n[1]), (t2n[0] - torch.div(t2n[1], K, rounding_mode="floor")).float() - mid))
+    token_valid = scene.valid[:, :, None].expand(N, H, K).reshape(N, H * K)
+    l2n = lane_slot_pairs(lane["position"], scene.lane_batch, lane["visible_mask"], n_position.reshape(N, H * K, 2),
+                          token_valid, scene.batch, backbone.l2a_radius)
+    l2n_embs = backbone.l2m_emb_layer(relation(
+        pick(lane["position"], l2n[0]), pick(tok_position, l2n[1]), pick(lane["heading"], l2n[0]),
+        pick(tok_heading, l2n[1])))
+    n2n_a = agent_slot_pairs(scene.batch, n_position.reshape(N, H * K, 2), token_valid, backbone.a2a_radius)
+    n2n_a_embs = backbone.m2m_a_emb_layer(relation(
+        pick(tok_position, n2n_a[0]), pick(tok_position, n2n_a[1]), pick(tok_heading, n2n_a[0]),
+        pick(tok_heading, n2n_a[1])))
+    n2n_h = per_mode(scene.m2m_h, K)
+    n2n_h_embs = backbone.m2m_h_emb_layer(relation(
+        pick(tok_position, n2n_h[0]), pick(tok_position, n2n_h[1]), pick(tok_heading, n2n_h[0]),
+        pick(tok_heading, n2n_h[1]), torch.div(n2n_h[0] - n2n_h[1], K, rounding_mode="floor").float()))
+    s2s = scene.s2s
+    n2n_s_embs = backbone.m2m_s_emb_layer(relation(
+        pick(tok_position, s2s[0]), pick(tok_position, s2s[1]), pick(tok_heading, s2s[0]), pick(tok_heading, s2s[1])))
+
+    n_embs = (backbone.t2n_attn_layer((t_embs, n_embs), t2n, t2n_embs)
+              + backbone.l2n_attn_layer((l_embs, n_embs), l2n, l2n_embs))
+    for i in range(backbone.num_attn_layers):
+        n_embs = backbone.n2n_a_attn_layers[i](n_embs, n2n_a, n2n_a_embs)
+        n_embs = backbone.n2n_h_attn_layers[i](n_embs, n2n_h, n2n_h_embs)
+        n_embs = backbone.n2n_s_attn_layers[i](n_embs, s2s, n2n_s_embs)
+    traj_output = to_global(proposal + head(n_embs).view(N, H, K, steps, 2), n_position, n_heading)
+    if prob_head is None:
+        return traj_output, None
+    return traj_output, torch.softmax(prob_head(n_embs.detach()).view(N, H, K), dim=-1)
 
 
 def future_targets(position: Tensor, visible: Tensor, history: int, future: int) -> tuple[Tensor, Tensor]:
@@ -532,6 +592,48 @@ def trained_modes(model: nn.Module, data, errors: Tensor, agents: Tensor) -> tup
     return kept, sum_into(errors[kept], scene, scenes).argmin(-1)[scene]
 
 
+def hpnet_terms(model: nn.Module, data, output: tuple[Tensor, ...], agents: Tensor | None = None,
+                horizon: int | None = None) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+    """HPNet's loss terms of ``output`` (:func:`hpnet_loss`) for the agents ``agents`` [n] (rows of
+    ``data["agent"]``; default all) over the first ``horizon`` future steps (default F).
+
+    Args:
+        output: ``(propose,)`` (the proposal stage alone), ``(propose, refine)`` or ``(propose, refine,
+            prob)``, each [n, H, K, f, 2] in the input frame (``prob`` [n, H, K]), rows those of ``agents``.
+
+    Returns:
+        ``(terms, points, rows)``: the terms ``propose`` (and ``refine``, ``prob`` where ``output`` has
+        them), each a mean, 0 where nothing is trained; the point count of the Huber means and the row
+        count of the cross-entropy's (for data-parallel means).
+    """
+    agent = data["agent"]
+    propose = output[0]
+    agents = torch.arange(propose.shape[0], device=propose.device) if agents is None else agents
+    H = model.num_historical_steps
+    steps = propose.shape[-2] if horizon is None else horizon
+    target, mask = future_targets(agent["position"][agents], agent["visible_mask"][agents], H, model.num_future_steps)
+    target, mask = target[:, :, :steps], mask[:, :, :steps]
+    visible = agent["visible_mask"][agents, :H]
+    errors = (torch.norm(propose - target.unsqueeze(2), dim=-1) * mask.unsqueeze(2)).sum(-1)  # [n, H, K]
+    kept, best = trained_modes(model, data, errors, agents)
+    keep = predict_mask(visible[kept], model.num_visible_steps)
+    points = mask[kept][keep]  # [n', f]
+    goal = target[kept][keep][points]
+    names = ("propose", "refine")[: min(len(output), 2)]
+    zero = propose.sum() * 0.0
+    if not bool(points.any()):
+        terms = {name: zero for name in names}
+        if len(output) > 2:
+            terms["prob"] = zero
+        return terms, points.sum(), keep.sum() * 0
+    chosen = best[..., None, None, None]
+    terms = {name: huber(torch.take_along_dim(traj[kept], chosen, 2).squeeze(2)[keep][points], goal)
+             for name, traj in zip(names, output)}
+    if len(output) > 2:
+        terms["prob"] = F.nll_loss(torch.log(output[2][kept][keep]), best[keep])
+    return terms, points.sum(), keep.sum()
+
+
 def hpnet_loss(model: nn.Module, data, output: tuple[Tensor, ...]) -> dict[str, Tensor]:
     """The authors' training loss of ``model``'s ``output`` on ``data`` (this HPNet or an official one).
 
@@ -541,23 +643,7 @@ def hpnet_loss(model: nn.Module, data, output: tuple[Tensor, ...]) -> dict[str, 
     the proposal over valid future steps; INTERACTION picks one mode per scene (summed over its agents to
     predict, ``agent.category`` 1).
     """
-    propose, refine = output[0], output[1]
-    agent = data["agent"]
-    H, Fs, variant = model.num_historical_steps, model.num_future_steps, hpnet_variant(model)
-    target, mask = future_targets(agent["position"], agent["visible_mask"], H, Fs)
-    visible = agent["visible_mask"][:, :H]
-    errors = (torch.norm(propose - target.unsqueeze(2), dim=-1) * mask.unsqueeze(2)).sum(-1)  # [N, H, K]
-    kept, best = trained_modes(model, data, errors, torch.arange(len(errors), device=errors.device))
-    propose, refine, target, mask, visible = (x[kept] for x in (propose, refine, target, mask, visible))
-    rows = torch.arange(best.shape[0], device=best.device)[:, None]
-    steps = torch.arange(best.shape[1], device=best.device)[None, :]
-    keep = predict_mask(visible, model.num_visible_steps)
-    points = mask[keep]  # [n', F]
-    goal = target[keep][points]
-    terms = {"propose": huber(propose[rows, steps, best][keep][points], goal),
-             "refine": huber(refine[rows, steps, best][keep][points], goal)}
-    if variant == "argoverse":
-        terms["prob"] = F.nll_loss(torch.log(output[2][keep]), best[keep])
+    terms = hpnet_terms(model, data, output)[0]
     terms["total"] = sum(terms.values())
     return terms
 

@@ -1,19 +1,25 @@
-"""The HPNet adapter (name ``hpnet``): FSN on HPNet's proposal stage, through hook contract v2. It serves
-this package's HPNet and the authors' (an official checkout, :func:`fsn_hpnet.official.import_official`)
-alike: both have the same module tree, and the adapter reads only their modules and hyper-parameters.
+"""The HPNet adapter (name ``hpnet``): FSN on HPNet, its rows read from the stage a config names
+(``backbone_stage``), through hook contract v2. It serves this package's HPNet and the authors' (an
+official checkout, :func:`fsn_hpnet.official.import_official`) alike: both have the same module tree, and
+the adapter reads only their modules and hyper-parameters.
 
 - Latent: the tokens of the last proposal-stage attention (``Backbone.m2m_s_attn_layers.<last>``),
   [N·H·K, D] (agent, historical step, mode); ``fsn_latent`` takes the last historical step and averages
   the K modes: [N, D].
-- Decoder: ``Backbone.traj_propose`` (a per-token MLP, D -> F·2, so agent-separable); each sub-decoder
-  of the bank is that head built for f steps (its output is laid out step by step, so the default warm
-  start, the leading rows, reproduces the proposal's first f steps). The refinement stage (the offset
-  head, ``proposal_to_anchor`` and the probability head, where F is hard-wired) is the backbone's own and
-  not part of FSN's rows, as in the paper ("the propose stage only").
-- The IT / IR baselines come from the model's forward: the refined trajectory at the last historical step
-  (``fsn_backbone_prediction``), trained with HPNet's own loss (``fsn_backbone_loss``).
-- Mode scores: the proposal stage has none (``mode_scores="none"``: uniform for FSN's rows); the Argoverse
-  variant's baseline has the probabilities of its head.
+- Decoder: ``Backbone.traj_propose`` (a per-token MLP, D -> F·2).
+- Stage ``propose`` (the paper's, the default): every row is a proposal. Each sub-decoder is that head
+  built for f steps (agent-separable; laid out step by step, so the default warm start, the leading rows,
+  reproduces the proposal's first f steps); the IT / IR baselines are the backbone's proposals, trained
+  with the proposal term of HPNet's loss; the forward ends at ``traj_propose``. No mode scores (uniform).
+- Stage ``refine`` (past the paper): every row is a refined trajectory. Each sub-decoder
+  (:class:`RefiningDecoder`) has its own proposal head, ``proposal_to_anchor``, ``traj_refine`` and (the
+  Argoverse variant) ``prob_decoder`` for f steps, the anchor at step f // 2; the refinement's attentions
+  and edge embeddings are the backbone's, shared by every horizon. ``fsn_decoder_call`` hands them, the
+  batch, the map encoder's output and the agent-history embeddings (``captures``) to the sub-decoder. The
+  baselines are the model's refined output (``fsn_backbone_prediction``), trained with HPNet's whole loss.
+- Loss (both stages, :func:`fsn_hpnet.model.hpnet_terms`): HPNet's own, on the modes HPNet trains
+  (Argoverse: per agent and historical step; INTERACTION: one joint mode per scene over its agents to
+  predict).
 """
 from __future__ import annotations
 
@@ -21,8 +27,8 @@ import torch
 from torch import Tensor, nn
 from torch_geometric.data import Batch
 
-from fsn_hpnet.model import (DEFAULTS, HPNet, TwoLayerMLP, future_targets, hpnet_loss, hpnet_variant, huber,
-                             predict_mask, to_global, trained_modes)
+from fsn_hpnet.model import (DEFAULTS, HPNet, TwoLayerMLP, hpnet_terms, hpnet_variant, proposal_of,
+                             refine, scene_edges, to_global)
 from fsn_hpnet.transform import hpnet_argoverse_transform, hpnet_interaction_transform, truncate_history
 from fsn_plugin.hookspecs import hookimpl
 from fsn_plugin.types import AdapterSpec, DecoderCall, Prediction, Target, checked_history_steps
@@ -31,23 +37,11 @@ OPTIONS = {"variant": "argoverse", "future_steps": 30, **{k: v for k, v in DEFAU
                                                          if k != "num_future_steps"},
            "max_agents": None, "lane_topology": "auto"}
 TRANSFORM_KEYS = ("num_historical_steps", "max_agents", "lane_topology")
+STAGES = ("propose", "refine")
 
 
 def _shape(model: HPNet) -> tuple[int, int, int]:
     return model.num_historical_steps, model.num_modes, model.Backbone.hidden_dim
-
-
-def _last_step(model: HPNet, data, index: Tensor) -> tuple[Tensor, Tensor]:
-    """Position [n, 2] and heading [n] of agents ``index`` at the last historical step."""
-    t = model.num_historical_steps - 1
-    agent = data["agent"]
-    return agent["position"][index, t], agent["heading"][index, t]
-
-
-def _proposal(model: HPNet, output: Tensor, n: int) -> Tensor:
-    """A sub-decoder's output [n·H·K, f·2] -> [n, H, K, f, 2] (frames of each agent and step)."""
-    H, K, _ = _shape(model)
-    return output.view(n, H, K, -1, 2)
 
 
 def _focal(data, n: int, device) -> Tensor:
@@ -60,16 +54,77 @@ def _focal(data, n: int, device) -> Tensor:
     return focal
 
 
+def _global_proposal(model: HPNet, batch, output: Tensor, index: Tensor) -> Tensor:
+    """A proposal head's output [n·H·K, f·2] for the agents ``index`` -> [n, H, K, f, 2], the input's frame."""
+    H, K, _ = _shape(model)
+    local = output.view(len(index), H, K, -1, 2)
+    agent = batch["agent"]
+    position, heading = agent["position"][index, :H], agent["heading"][index, :H]
+    return to_global(local, position[:, :, None].expand(-1, -1, K, 2), heading[:, :, None].expand(-1, -1, K))
+
+
+def _refined(model: HPNet, output: tuple[Tensor, ...]) -> Prediction:
+    """The refined trajectories (and, Argoverse, probabilities) at the last historical step of a model's or a
+    refining sub-decoder's output."""
+    refined = output[1][:, -1]  # [n, K, f, 2], the input's frame
+    n = refined.shape[0]
+    horizon = torch.full((n,), refined.shape[2], device=refined.device)
+    if hpnet_variant(model) == "argoverse":
+        return Prediction(refined, output[2][:, -1], horizon, scores="probs")
+    return Prediction(refined, refined.new_zeros(n, refined.shape[1]), horizon, scores="none")
+
+
+def _loss_terms(terms: dict, points: Tensor, rows: Tensor) -> dict:
+    reg = terms["propose"] + terms.get("refine", 0.0)
+    cls = terms.get("prob", reg * 0.0)
+    return {"reg": reg, "cls": cls, "counts": {"reg": points, "cls": rows if "prob" in terms else 0}}
+
+
+class RefiningDecoder(nn.Module):
+    """HPNet's two stages for f steps, one sub-decoder of the bank at stage ``refine``.
+
+    Owns the heads built for f steps (names and layouts as the backbone's): ``traj_propose`` (D -> f·2),
+    ``proposal_to_anchor`` (f·2 -> D), ``traj_refine`` (D -> f·2) and, with ``probabilities``,
+    ``prob_decoder`` (D -> 1). The refinement's attentions and edge embeddings are the backbone's, handed
+    in the call (shared by every horizon, not owned).
+
+    ``forward(m_embs [N·H·K, D], data, scene, t_embs [N·H, D], l_embs [M, D], backbone)`` ->
+    ``(traj_propose, traj_output[, prob])``, [N, H, K, f, 2] in the input frame ([N, H, K] probabilities),
+    the form of HPNet's own output.
+    """
+
+    def __init__(self, dim: int, horizon: int, probabilities: bool) -> None:
+        super().__init__()
+        if horizon < 2:
+            raise ValueError(f"RefiningDecoder: horizon {horizon}: the refinement's anchor needs 2 steps or more")
+        self.traj_propose = TwoLayerMLP(dim, dim, horizon * 2)
+        self.proposal_to_anchor = TwoLayerMLP(horizon * 2, dim, dim)
+        self.traj_refine = TwoLayerMLP(dim, dim, horizon * 2)
+        self.prob_decoder = TwoLayerMLP(dim, dim, 1) if probabilities else None
+
+    def forward(self, m_embs: Tensor, data, scene, t_embs: Tensor, l_embs: Tensor, backbone: nn.Module):
+        proposal = proposal_of(self.traj_propose(m_embs), scene)
+        traj_output, prob = refine(backbone, data, scene, t_embs, l_embs, proposal, self.proposal_to_anchor,
+                                   self.traj_refine, self.prob_decoder)
+        return (proposal, traj_output) if prob is None else (proposal, traj_output, prob)
+
+
 class HPNetAdapter:
-    """Teaches fsn-plugin HPNet, this package's or an official checkout's (Argoverse and INTERACTION variants)."""
+    """Teaches fsn-plugin HPNet, this package's or an official checkout's (Argoverse and INTERACTION variants),
+    at stage ``propose`` or ``refine``."""
 
     @hookimpl
-    def fsn_spec(self, model):
+    def fsn_spec(self, model, stage):
         backbone = model.Backbone
+        refining = stage == "refine"
+        probabilities = refining and hpnet_variant(model) == "argoverse"
         return AdapterSpec(latent_path=f"Backbone.m2m_s_attn_layers.{backbone.num_attn_layers - 1}",
-                           decoder_path="Backbone.traj_propose", feature_path="mlp.1",
+                           decoder_path="Backbone.traj_propose",
+                           feature_path="traj_propose.mlp.1" if refining else "mlp.1",
                            latent_dim=backbone.hidden_dim, future_steps=model.num_future_steps,
-                           num_modes=model.num_modes, mode_scores="none", stages=("propose",))
+                           num_modes=model.num_modes, mode_scores="probs" if probabilities else "none",
+                           stages=STAGES, agent_separable=not refining,
+                           captures={"t_embs": "Backbone.a_emb_layer", "l_embs": "MapEncoder"} if refining else {})
 
     @hookimpl
     def fsn_latent(self, model, batch, captured):
@@ -82,9 +137,33 @@ class HPNetAdapter:
         return features.view(-1, H * K, D)
 
     @hookimpl
-    def fsn_build_decoder(self, model, horizon):
+    def fsn_decoder_call(self, model, batch, call, captured, stage):
+        if stage != "refine":
+            return None
+        backbone = model.Backbone
+        return DecoderCall(call.args, {"data": batch, "scene": scene_edges(backbone, batch),
+                                       "t_embs": captured["t_embs"].reshape(-1, backbone.hidden_dim),
+                                       "l_embs": captured["l_embs"], "backbone": backbone})
+
+    @hookimpl
+    def fsn_build_decoder(self, model, horizon, stage):
         D = model.Backbone.hidden_dim
+        if stage == "refine":
+            return RefiningDecoder(D, horizon, hpnet_variant(model) == "argoverse")
         return TwoLayerMLP(D, D, horizon * 2)
+
+    @hookimpl
+    def fsn_warm_start(self, model, decoder, horizon, stage):
+        """At ``refine``: each head from the backbone's of that name, its leading part (the first f steps'
+        output rows of ``traj_propose`` and ``traj_refine``, the first f steps' input columns of
+        ``proposal_to_anchor``). At f = F the sub-decoder is the backbone's two stages."""
+        if stage != "refine":
+            return None
+        source = model.Backbone.state_dict()
+        for key, value in decoder.state_dict().items():
+            full = source[key]
+            value.copy_(full[tuple(slice(0, size) for size in value.shape)])
+        return True
 
     @hookimpl
     def fsn_select_agents(self, model, call, index):
@@ -93,21 +172,20 @@ class HPNetAdapter:
         return DecoderCall((call.args[0][rows],), {})
 
     @hookimpl
-    def fsn_prediction(self, model, batch, output, index):
-        local = _proposal(model, output, len(index))[:, -1]  # [n, K, f, 2] at the last historical step
-        position, heading = _last_step(model, batch, index)
-        traj = to_global(local, position[:, None].expand(-1, local.shape[1], 2), heading[:, None].expand(-1, local.shape[1]))
+    def fsn_select_output(self, model, output, index):
+        return tuple(part[index] for part in output)
+
+    @hookimpl
+    def fsn_prediction(self, model, batch, output, index, stage):
+        if stage == "refine":
+            return _refined(model, output)
+        traj = _global_proposal(model, batch, output, index)[:, -1]  # [n, K, f, 2] at the last historical step
         return Prediction(traj, traj.new_zeros(traj.shape[:2]), torch.full((len(index),), traj.shape[2],
                                                                             device=traj.device), scores="none")
 
     @hookimpl
     def fsn_backbone_prediction(self, model, batch, output):
-        refined = output[1][:, -1]  # [N, K, F, 2], the input's frame
-        n = refined.shape[0]
-        horizon = torch.full((n,), refined.shape[2], device=refined.device)
-        if hpnet_variant(model) == "argoverse":
-            return Prediction(refined, output[2][:, -1], horizon, scores="probs")
-        return Prediction(refined, refined.new_zeros(n, refined.shape[1]), horizon, scores="none")
+        return _refined(model, output)
 
     @hookimpl
     def fsn_targets(self, model, batch):
@@ -125,35 +203,17 @@ class HPNetAdapter:
                       history_valid=valid[:, :H].bool())
 
     @hookimpl
-    def fsn_loss(self, model, batch, output, index, horizon):
-        """HPNet's proposal loss for f = ``horizon`` steps: Huber on the mode HPNet trains (Argoverse: each
-        (agent, historical step)'s best by the summed L2 of the proposal; INTERACTION: one per scene and step
-        for its agents to predict among ``index``, the only agents trained there), at the steps HPNet
-        trains (``num_visible_steps`` visible). At f = F on all agents it is HPNet's own ``propose`` term."""
-        agent = batch["agent"]
-        H = model.num_historical_steps
-        proposal = _proposal(model, output, len(index))  # [n, H, K, f, 2], frames of (agent, step)
-        position, heading = agent["position"][index, :H], agent["heading"][index, :H]
-        K = proposal.shape[2]
-        traj = to_global(proposal, position[:, :, None].expand(-1, -1, K, 2), heading[:, :, None].expand(-1, -1, K))
-        target, mask = future_targets(agent["position"][index], agent["visible_mask"][index], H, model.num_future_steps)
-        target, mask = target[:, :, :horizon], mask[:, :, :horizon]
-        errors = (torch.norm(traj - target.unsqueeze(2), dim=-1) * mask.unsqueeze(2)).sum(-1)  # [n, H, K]
-        kept, best = trained_modes(model, batch, errors, index)
-        traj, target, mask = traj[kept], target[kept], mask[kept]
-        keep = predict_mask(agent["visible_mask"][index[kept], :H], model.num_visible_steps)
-        chosen = torch.take_along_dim(traj, best[..., None, None, None], 2).squeeze(2)  # [n, H, f, 2]
-        points = mask[keep]
-        zero = traj.sum() * 0.0
-        if not bool(points.any()):
-            return {"reg": zero, "cls": zero, "counts": {"reg": 0, "cls": 0}}
-        return {"reg": huber(chosen[keep][points], target[keep][points]), "cls": zero,
-                "counts": {"reg": points.sum(), "cls": 0}}
+    def fsn_loss(self, model, batch, output, index, horizon, stage):
+        """HPNet's loss for f = ``horizon`` steps (:func:`fsn_hpnet.model.hpnet_terms`) on the modes HPNet
+        trains: at ``propose`` its proposal term, at ``refine`` the proposal and refinement terms
+        (``reg``) and, Argoverse, the probabilities' cross-entropy (``cls``). At f = F on all agents it is
+        HPNet's own loss of that stage."""
+        parts = output if stage == "refine" else (_global_proposal(model, batch, output, index),)
+        return _loss_terms(*hpnet_terms(model, batch, parts, index, horizon))
 
     @hookimpl
     def fsn_backbone_loss(self, model, batch, output, horizon):
-        terms = hpnet_loss(model, batch, output)
-        return {"reg": terms["propose"] + terms["refine"], "cls": terms.get("prob", terms["propose"] * 0.0)}
+        return _loss_terms(*hpnet_terms(model, batch, output))
 
     @hookimpl
     def fsn_truncate_history(self, model, batch, steps):

@@ -108,7 +108,8 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
         if terms is None:
             agents = manager.hook.fsn_targets(model=plain, batch=batch).future.shape[0]
             terms = manager.hook.fsn_loss(model=plain, batch=batch, output=output,
-                                          index=torch.arange(agents, device=device), horizon=horizon)
+                                          index=torch.arange(agents, device=device), horizon=horizon,
+                                          stage=manager.stage)
         return terms["reg"] + terms["cls"], plain_opt
 
     def fsn_step(batch, batch_labels):  # through FSNModel.forward, as the protocol (and DDP) trains it

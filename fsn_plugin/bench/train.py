@@ -37,7 +37,8 @@ def _our_loss(manager: AdapterManager, model, batch, forward=None) -> torch.Tens
     (default ``model``) runs the forward pass, e.g. a DistributedDataParallel wrapper of ``model``."""
     output = (forward or model)(batch)
     agents = torch.arange(batch.num_nodes)
-    terms = manager.hook.fsn_loss(model=model, batch=batch, output=output, index=agents, horizon=model.future_steps)
+    terms = manager.hook.fsn_loss(model=model, batch=batch, output=output, index=agents, horizon=model.future_steps,
+                                      stage=None)
     return terms["reg"] + terms["cls"]
 
 

@@ -56,7 +56,7 @@ from fsn_plugin.protocol.harness import run_comparison
 from fsn_plugin.protocol.manifest import Manifest
 from fsn_plugin.protocol.submission import write_submissions
 from fsn_plugin.protocol.training import Convergence, fit, load_trained, outcome, stage_seed
-from fsn_plugin.backbone import BackboneView, stage_of
+from fsn_plugin.backbone import BackboneView, adapter_spec
 from fsn_plugin.retrofit import FlexiSteps, FSNModel
 from fsn_plugin.score.scores import horizon_labels, horizon_scores
 from fsn_plugin.types import Prediction, move_batch
@@ -161,8 +161,8 @@ class Protocol:
                               f"(its options: {', '.join(sorted(defaults))})")
         self.options = {**defaults, **config["model"], "future_steps": config["horizons"]["future"]}
         try:  # the stage is checked against the adapter's spec of a model built here, before any data is read
-            stage_of(self.manager.hook.fsn_spec(model=self.manager.hook.fsn_build_model(
-                options=self.options, horizon=config["horizons"]["future"])), self.manager.stage, self.manager.name)
+            adapter_spec(self.manager, self.manager.hook.fsn_build_model(options=self.options,
+                                                                      horizon=config["horizons"]["future"]))
         except PluginError as error:
             raise ConfigError(f"config: backbone_stage: {error}") from None
         self.device = engine.device or torch.device(config["device"])
