@@ -221,6 +221,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_at_least(1), help="precision: timed steps per precision (default 40)")
     p.add_argument("--model", action="append", default=[], type=_model_option, metavar="KEY=VALUE",
                    help="overhead: an adapter option over its default, e.g. hidden_dim=32 (repeatable)")
+    p.add_argument("--stage", help="overhead: the stage FSN's rows are read from (a multi-stage backbone's, "
+                   "e.g. hpnet: propose or refine; default its first)")
     p.set_defaults(func=cmd_bench)
     return top
 

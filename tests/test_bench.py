@@ -157,5 +157,7 @@ def test_overhead_model_options_are_checked_before_any_work(capsys):
 
     assert main(["bench", "overhead", "--adapter", "hpnet", "--model", "hidden=32"]) == 2
     assert "fsn: error: --model hidden: not an option of adapter 'hpnet'" in capsys.readouterr().err
+    assert main(["bench", "overhead", "--adapter", "hpnet", "--stage", "final"]) == 2
+    assert "stage 'final': adapter 'hpnet' cannot read its rows there" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["bench", "overhead", "--model", "hidden_dim"])  # not KEY=VALUE: argparse's usage error

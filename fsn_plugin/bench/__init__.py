@@ -23,7 +23,8 @@ def run(what: str, args) -> None:
     elif what == "overhead":
         from fsn_plugin.bench.overhead import bench_overhead
 
-        print(bench_overhead(args.adapter, quick=args.quick, device=args.device, model=dict(args.model)))
+        print(bench_overhead(args.adapter, quick=args.quick, device=args.device, model=dict(args.model),
+                             stage=args.stage))
     elif what == "train":
         from fsn_plugin.bench.train import bench_train
 

@@ -19,6 +19,7 @@ import time
 import torch
 from torch import Tensor
 
+from fsn_plugin.backbone import adapter_spec
 from fsn_plugin.baselines import constant_velocity
 from fsn_plugin.bench._common import av1_train_batches
 from fsn_plugin.config import ConfigError
@@ -80,21 +81,25 @@ def _fit_apm(fsn: FlexiSteps, batches: list, labels: list, steps: int) -> float:
     return float((fsn.apm.predict(latent)[labelled] == target[labelled]).double().mean())
 
 
-def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cpu", model: dict | None = None) -> str:
+def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cpu", model: dict | None = None,
+                   stage: str | None = None) -> str:
     """The table, as markdown text; ``model``: adapter options over its defaults (``fsn bench overhead
-    --model hidden_dim=32``), e.g. to size a model down for a CPU."""
+    --model hidden_dim=32``), e.g. to size a model down for a CPU; ``stage``: the stage FSN's rows are read
+    from (``--stage refine``; the plain backbone runs its whole forward either way)."""
     device = torch.device(device)
-    manager = AdapterManager(adapter)
+    manager = AdapterManager(adapter, stage=stage)
     options = manager.hook.fsn_model_options()
     unknown = sorted(set(model or {}) - set(options))
     if unknown:
         raise ConfigError(f"--model {unknown[0]}: not an option of adapter {adapter!r} ({', '.join(sorted(options))})")
     options = {**options, **(model or {})}
-    batches = [move_batch(b, device) for b in av1_train_batches(manager, options, 2 if quick else 4, 8 if quick else 16)]
     horizon = options["future_steps"]
     torch.manual_seed(0)
     plain = manager.hook.fsn_build_model(options=options, horizon=horizon).to(device)  # no FSN hooks on it
-    fsn = retrofit(copy.deepcopy(plain), manager.adapter, BANK).to(device)
+    adapter_spec(manager, plain)  # a stage the adapter lacks: one line, before any data is read
+    batches = [move_batch(b, device) for b in av1_train_batches(manager, options, 2 if quick else 4, 8 if quick else 16)]
+    fsn = retrofit(copy.deepcopy(plain), manager, BANK).to(device)
+    stage = fsn.fsn.backbone.stage
     fsn.fsn.warm_start_bank()
     labels = [_labels(fsn.fsn, b) for b in batches]
     accuracy = _fit_apm(fsn.fsn, batches, labels, 60 if quick else 300)
@@ -109,7 +114,7 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
             agents = manager.hook.fsn_targets(model=plain, batch=batch).future.shape[0]
             terms = manager.hook.fsn_loss(model=plain, batch=batch, output=output,
                                           index=torch.arange(agents, device=device), horizon=horizon,
-                                          stage=manager.stage)
+                                          stage=stage)
         return terms["reg"] + terms["cls"], plain_opt
 
     def fsn_step(batch, batch_labels):  # through FSNModel.forward, as the protocol (and DDP) trains it
@@ -163,7 +168,8 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
     mb = 1 / 2 ** 20
     agents = sum(len(b) for b in labels) / len(batches)
     sized = "".join(f", {key}={value}" for key, value in (model or {}).items())
-    lines = [f"adapter {adapter}{sized} on {device}, {len(batches)} batches of {batches[0].num_graphs if hasattr(batches[0], 'num_graphs') else '?'} "
+    at = f" at stage {stage}" if stage else ""
+    lines = [f"adapter {adapter}{sized}{at} on {device}, {len(batches)} batches of {batches[0].num_graphs if hasattr(batches[0], 'num_graphs') else '?'} "
              f"Argoverse 1 sequences ({agents:.0f} agents per batch), bank {BANK}, route all, lambda 0.5",
              "", "| | plain | FSN | FSN / plain | goal |", "|---|---|---|---|---|",
              f"| training step, median (s) | {median['plain']:.3f} | {median['fsn']:.3f} | "
