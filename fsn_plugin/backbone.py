@@ -124,15 +124,15 @@ class BackboneView:
         self.spec = adapter_spec(self.manager, model)
         self.latent_module = submodule(model, self.spec.latent_path, "latent_path")
         self.decoder = submodule(model, self.spec.decoder_path, "decoder_path")
-        if not self.spec.agent_separable and not self.manager.hook.fsn_select_output.get_hookimpls():
+        if not self.spec.agent_separable and not self.manager.implements("fsn_select_output"):
             raise PluginError(f"adapter {self.manager.name!r}: a decoder declared not agent-separable needs "
                               "the fsn_select_output hook")
-        if self.spec.agent_separable and not self.manager.hook.fsn_select_agents.get_hookimpls():
+        if self.spec.agent_separable and not self.manager.implements("fsn_select_agents"):
             raise PluginError(f"adapter {self.manager.name!r}: an agent-separable decoder (AdapterSpec's default) "
                               "needs the fsn_select_agents hook; a decoder that attends across agents declares "
                               "agent_separable=False and implements fsn_select_output instead")
         self.captures = {name: submodule(model, path, f"captures[{name!r}]") for name, path in self.spec.captures.items()}
-        if self.captures and not self.manager.hook.fsn_decoder_call.get_hookimpls():
+        if self.captures and not self.manager.implements("fsn_decoder_call"):
             raise PluginError(f"adapter {self.manager.name!r}: AdapterSpec.captures are handed to the fsn_decoder_call "
                               "hook, which the adapter does not implement")
         self.stage = stage_of(self.spec, self.manager.stage, self.manager.name)
@@ -140,7 +140,7 @@ class BackboneView:
         # at a later stage they are the model's output, and the bank's sub-decoders cover the stages up to it
         self.at_decoder = bool(self.spec.stages) and self.stage == self.spec.stages[0]
         self.past_decoder = bool(self.spec.stages) and not self.at_decoder
-        if self.past_decoder and not self.manager.hook.fsn_backbone_prediction.get_hookimpls():
+        if self.past_decoder and not self.manager.implements("fsn_backbone_prediction"):
             raise PluginError(f"adapter {self.manager.name!r}: at stage {self.stage!r}, past the decoder's, the "
                               "baselines are the model's output: implement fsn_backbone_prediction")
         self.attached = False
@@ -185,23 +185,17 @@ class BackboneView:
         return self.recording(stop=False).active()
 
     def latent(self, recording: Recording, batch: Any) -> Tensor:
-        """The latent [N, D] a recording of a forward on ``batch`` holds (reduced by ``fsn_latent`` where
-        the adapter has it)."""
-        raw = recording["latent"]
-        latent = self.manager.hook.fsn_latent(model=self.model, batch=batch, captured=raw)
-        return raw if latent is None else latent
+        """The latent [N, D] a recording of a forward on ``batch`` holds (through ``fsn_latent``)."""
+        return self.manager.hook.fsn_latent(model=self.model, batch=batch, captured=recording["latent"])
 
     def captured(self, recording: Recording, batch: Any) -> tuple[Tensor, DecoderCall]:
         """The latent [N, D] and the bank's call (the decoder's, or what ``fsn_decoder_call`` builds from it
         and the ``captures``) a recording of a forward on ``batch`` holds."""
-        call = recording["decoder"]
-        if self.manager.hook.fsn_decoder_call.get_hookimpls():
-            built = self.manager.hook.fsn_decoder_call(
-                model=self.model, batch=batch, call=call, stage=self.stage,
-                captured={name: recording[f"captures[{name!r}]"] for name in self.captures})
-            if built is not None and not isinstance(built, DecoderCall):
-                raise PluginError(f"fsn_decoder_call: must return a DecoderCall, got {type(built).__name__}")
-            call = built if built is not None else call
+        call = self.manager.hook.fsn_decoder_call(
+            model=self.model, batch=batch, call=recording["decoder"], stage=self.stage,
+            captured={name: recording[f"captures[{name!r}]"] for name in self.captures})
+        if not isinstance(call, DecoderCall):
+            raise PluginError(f"fsn_decoder_call: must return a DecoderCall, got {type(call).__name__}")
         return self.latent(recording, batch), call
 
     def run_to_decoder(self, batch: Any) -> Recording:
@@ -232,9 +226,9 @@ class BackboneView:
     def training_step(self, batch: Any, horizon: int, forward: nn.Module | None = None,
                       reduce: Callable[[Tensor], Tensor] | None = None) -> tuple[dict[str, Tensor], Tensor, Any]:
         """The backbone's own loss ``{"reg", "cls", "total"}`` on ``batch``, through its forward
-        (``fsn_backbone_loss`` on the model's output where the adapter has it, else ``fsn_loss`` on it; at the
-        decoder's stage ``fsn_loss`` on the decoder's output, the forward ended there), with the latent
-        [N, D] and the output of that forward (at the decoder's stage: the decoder's).
+        (``fsn_backbone_loss`` on the model's output; at the decoder's stage ``fsn_loss`` on the decoder's
+        output, the forward ended there), with the latent [N, D] and the output of that forward (at the
+        decoder's stage: the decoder's).
 
         Args:
             forward: what to call instead of :attr:`train_module` (its DDP wrapper, say: gradients are then
@@ -245,14 +239,12 @@ class BackboneView:
         """
         if self.at_decoder:
             latent, output = (forward or self.train_module)(batch)
-            terms = None
+            terms = self.loss(batch, output, torch.arange(latent.shape[0], device=latent.device), horizon)
         else:
             with self.observe() as recording:
                 output = (forward or self.model)(batch if isinstance(batch, Tensor) else copy.copy(batch))
             terms = self.manager.hook.fsn_backbone_loss(model=self.model, batch=batch, output=output, horizon=horizon)
             latent = self.latent(recording, batch)
-        if terms is None:
-            terms = self.loss(batch, output, torch.arange(latent.shape[0], device=latent.device), horizon)
         reg, cls = terms["reg"], terms["cls"]
         if reduce is not None:
             counts = torch.stack(term_counts(terms, latent.shape[0], latent.device))
@@ -263,18 +255,17 @@ class BackboneView:
 
     def output_prediction(self, batch: Any, output: Any) -> Prediction:
         """Every agent's prediction from the output of one forward of :meth:`training_step` on ``batch``."""
-        if self.manager.hook.fsn_backbone_prediction.get_hookimpls() and not self.at_decoder:
+        if not self.at_decoder:
             return self.manager.hook.fsn_backbone_prediction(model=self.model, batch=batch, output=output)
-        agents = self.targets(batch).scene  # the model's output is its decoder's (as fsn_loss reads it)
+        agents = self.targets(batch).scene  # at the decoder's stage the output is the decoder's
         return self.prediction(batch, output, torch.arange(len(agents), device=agents.device))
 
     def backbone_prediction(self, batch: Any) -> Prediction:
         """The backbone's own prediction of every agent (the IT / IR baselines): from its forward's output
-        through ``fsn_backbone_prediction`` where the adapter has it, else (and at the decoder's stage) from
-        its decoder's output."""
-        if self.manager.hook.fsn_backbone_prediction.get_hookimpls() and not self.at_decoder:
-            return self.output_prediction(batch, self.model(batch if isinstance(batch, Tensor) else copy.copy(batch)))
-        return self.prediction(batch, *self.decoder_output(batch))
+        through ``fsn_backbone_prediction``; at the decoder's stage from its decoder's output."""
+        if self.at_decoder:
+            return self.prediction(batch, *self.decoder_output(batch))
+        return self.output_prediction(batch, self.model(batch if isinstance(batch, Tensor) else copy.copy(batch)))
 
     def freeze_unreached(self, batch: Any, horizon: int) -> list[str]:
         """Freeze what the backbone's own loss on ``batch`` reaches on no rank (at the decoder's stage: the
@@ -304,26 +295,13 @@ class BackboneView:
 
     def kl_features(self, features: Tensor) -> Tensor:
         """A sub-decoder's hidden feature, agents first ([n, ..., D])."""
-        laid = self.manager.hook.fsn_kl_features(model=self.model, features=features, stage=self.stage)
-        return features.movedim(self.spec.feature_agent_dim, 0) if laid is None else laid
+        return self.manager.hook.fsn_kl_features(model=self.model, features=features, stage=self.stage)
 
     @torch.no_grad()
     def warm_start(self, decoder: nn.Module, horizon: int) -> None:
-        """Start ``decoder`` (built for ``horizon`` steps) from the backbone's trained decoder:
-        ``fsn_warm_start`` where the adapter has it, else tensors of equal shape are copied and an output
-        layer with fewer rows takes the leading rows (its first steps when outputs are laid out step by
-        step, as HiVT's and the example's are); other tensors keep their fresh initialisation."""
-        if self.manager.hook.fsn_warm_start(model=self.model, decoder=decoder, horizon=horizon, stage=self.stage):
-            return
-        source = self.decoder.state_dict()
-        for key, value in decoder.state_dict().items():
-            src = source.get(key)
-            if src is None or src.dim() != value.dim():
-                continue
-            if src.shape == value.shape:
-                value.copy_(src)
-            elif value.dim() and src.shape[1:] == value.shape[1:] and src.shape[0] >= value.shape[0]:
-                value.copy_(src[: value.shape[0]])
+        """Start ``decoder`` (built for ``horizon`` steps) from the backbone's trained decoder
+        (``fsn_warm_start``; its default: :mod:`fsn_plugin.defaults`)."""
+        self.manager.hook.fsn_warm_start(model=self.model, decoder=decoder, horizon=horizon, stage=self.stage)
 
     def targets(self, batch: Any) -> Target:
         return self.manager.hook.fsn_targets(model=self.model, batch=batch)

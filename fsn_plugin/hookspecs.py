@@ -166,9 +166,9 @@ def fsn_loss(model: nn.Module, batch: Any, output: Any, index: Tensor, horizon: 
 
 
 # ---------------------------------------------------------------- adapter hooks: optional (contract v2)
-# Each has a default that serves a backbone whose model output is its decoder's output, whose latent module
-# outputs [N, D] and whose decoder is agent-separable (HiVT, the example). Two-stage backbones (HPNet)
-# implement them.
+# Each has a default (fsn_plugin/defaults.py, registered trylast) that serves a backbone whose model output
+# is its decoder's output, whose latent module outputs [N, D] and whose decoder is agent-separable (HiVT,
+# the example). Two-stage backbones (HPNet) implement them.
 
 
 @hookspec(firstresult=True)

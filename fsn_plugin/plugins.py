@@ -19,6 +19,7 @@ from typing import Any, Callable
 import pluggy
 
 from fsn_plugin import hookspecs
+from fsn_plugin.defaults import DefaultHooks
 from fsn_plugin.hookspecs import PROJECT
 from fsn_plugin.score.scores import BUILTIN_SCORES
 
@@ -169,12 +170,17 @@ class AdapterManager:
             self.manager.register(self.adapter, name=f"adapter {self.name}")
         except pluggy.PluginValidationError as error:
             raise PluginError(f"adapter {self.name!r}: {error}") from None
+        self.manager.register(DefaultHooks(self), name="defaults")
         self.hook = self.manager.hook
         self.require(required)
 
+    def implements(self, hook: str) -> bool:
+        """Whether the adapter itself implements ``hook`` (not only :mod:`fsn_plugin.defaults`)."""
+        return any(impl.plugin is self.adapter for impl in getattr(self.hook, hook).get_hookimpls())
+
     def require(self, hooks: tuple[str, ...]) -> None:
         """Refuse the adapter unless it implements ``hooks`` (the protocol's need more than retrofit)."""
-        missing = [hook for hook in hooks if not getattr(self.hook, hook).get_hookimpls()]
+        missing = [hook for hook in hooks if not self.implements(hook)]
         if missing:
             raise PluginError(f"adapter {self.name!r} is missing required hooks: {', '.join(missing)}")
         self.required = tuple(dict.fromkeys(self.required + tuple(hooks)))

@@ -93,7 +93,7 @@ def _check_inference(view: BackboneView, batch: Any) -> None:
     latent, call = view.captured(recording, batch)  # call: the bank's
     raw = recording["decoder"]
     output = view.decoder(*raw.args, **raw.kwargs)
-    post_processed = bool(hook.fsn_backbone_prediction.get_hookimpls())
+    post_processed = view.manager.implements("fsn_backbone_prediction")
     _require(post_processed or _close(own, output), "fsn_spec.decoder_path",
              f"re-running the captured call of {spec.decoder_path!r} must reproduce the model's own output "
              f"(the model returned {_describe(own)}, the decoder {_describe(output)}); a model that "
@@ -101,7 +101,7 @@ def _check_inference(view: BackboneView, batch: Any) -> None:
     if view.past_decoder:  # the bank's output form is the stage's: a warm-started sub-decoder for F makes one
         output = _stage_output(view, call)
     _require(isinstance(latent, Tensor) and latent.dim() == 2 and latent.shape[1] == spec.latent_dim,
-             "fsn_latent" if hook.fsn_latent.get_hookimpls() else "fsn_spec.latent_path",
+             "fsn_latent" if view.manager.implements("fsn_latent") else "fsn_spec.latent_path",
              f"the latent must be [N, D={spec.latent_dim}], got {_describe(latent)}")
     n = latent.shape[0]
     index = torch.arange(n, device=latent.device)
@@ -172,7 +172,7 @@ def _check_bank_decoders(view: BackboneView, call, batch: Any, index: Tensor, pr
     reproduces the backbone's decoder; the KL feature is laid out agents first."""
     spec, n = view.spec, len(index)
     short = max(1, spec.future_steps // 3)
-    warm_hook = "fsn_warm_start" if view.manager.hook.fsn_warm_start.get_hookimpls() else "fsn_build_decoder"
+    warm_hook = "fsn_warm_start" if view.manager.implements("fsn_warm_start") else "fsn_build_decoder"
     decoder = view.build_decoder(short).to(index.device).eval()
     shorter = view.prediction(batch, decoder(*call.args, **call.kwargs), index)
     _require(tuple(shorter.traj.shape) == (n, spec.num_modes, short, 2), "fsn_build_decoder",
@@ -199,7 +199,7 @@ def _check_bank_decoders(view: BackboneView, call, batch: Any, index: Tensor, pr
              "the backbone, must reproduce the backbone's decoder")
     _require(len(seen) == 1, "fsn_spec.feature_path", f"{spec.feature_path!r} ran {len(seen)} times in one call "
              "of the decoder: the KL term distils one feature per call, so name a module that runs once")
-    has_layout = bool(view.manager.hook.fsn_kl_features.get_hookimpls())
+    has_layout = view.manager.implements("fsn_kl_features")
     features = view.kl_features(seen[0])
     if not has_layout and isinstance(features, Tensor) and features.dim() == 2 and features.shape[0] == n * spec.num_modes:
         raise AdapterCheckError("fsn_kl_features", f"the KL feature is [N·K={features.shape[0]}, D] (agents and "
@@ -221,7 +221,7 @@ def _check_loss(view: BackboneView, batch: Any) -> None:
     terms = view.loss(batch, *_bank_output(view, batch), view.spec.future_steps)
     _check_terms(terms, "fsn_loss")
     hook = view.manager.hook
-    if hook.fsn_backbone_loss.get_hookimpls():
+    if view.manager.implements("fsn_backbone_loss"):
         output = view.model(copy.copy(batch))
         _check_terms(hook.fsn_backbone_loss(model=view.model, batch=batch, output=output, horizon=view.spec.future_steps),
                      "fsn_backbone_loss")

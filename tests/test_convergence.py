@@ -89,7 +89,8 @@ def test_a_metric_that_is_not_finite_stops_the_stage_with_its_epoch(tmp_path):
 
 
 def test_the_dev_split_is_a_fixed_share_of_the_train_scenes_disjoint_from_the_rest(synthetic_data, tmp_path):
-    from fsn_plugin.protocol.runner import Protocol, dev_scenes
+    from fsn_plugin.protocol.runner import Protocol
+    from fsn_plugin.protocol.samples import dev_scenes
 
     ids = [str(i) for i in range(1, 3001)]
     held = dev_scenes(ids, 0.1)

@@ -706,7 +706,7 @@ def test_interaction_focal_agent_without_an_interesting_one_is_the_smallest_nume
 
 def test_data_window_stride_sets_the_recording_windows_and_is_validated(interaction):
     from fsn_plugin.config import ConfigError, load_config
-    from fsn_plugin.protocol.runner import split_reader
+    from fsn_plugin.protocol.samples import split_reader
 
     root, reader = interaction
     header = CASE_HEADER[1:12]

@@ -368,7 +368,7 @@ def test_fsn_eval_test_predictions_of_scenes_with_several_scored_agents_are_in_t
 
     from fsn_plugin.backbone import BackboneView
     from fsn_plugin.plugins import AdapterManager
-    from fsn_plugin.protocol.runner import Protocol
+    from fsn_plugin.protocol.figures import scene_frame
 
     run, data = finished_interaction_run
     assert main(["eval", str(run), "--data", str(data / "val"), "--map-dir", str(data / "maps"), "--format",
@@ -384,7 +384,7 @@ def test_fsn_eval_test_predictions_of_scenes_with_several_scored_agents_are_in_t
         scene = scenes[i]
         target = view.targets(manager.hook.fsn_collate(samples=[manager.hook.fsn_transform(scene=scene, options=options)]))
         rows = torch.arange(len(target.scene))
-        frame = Protocol._scene_frame(scene, target, rows)
+        frame = scene_frame(scene, target, rows)
         history = target.history[target.eval_mask].double().numpy()  # [scored rows, H, 2]
         valid = target.history_valid[target.eval_mask].numpy()
         observed = scene.positions[scene.scored, : scene.num_observed][:, -history.shape[1]:]  # [tracks, H, 2]

@@ -64,6 +64,33 @@ def test_incomplete_adapter_is_refused_with_the_missing_hooks():
         AdapterManager(HalfAdapter())
 
 
+def test_the_defaults_answer_after_the_adapter_and_only_where_it_gives_none(example_model, example_batch):
+    # every manager holds the defaults plugin (trylast): HiVT has no fsn_warm_start, HPNet's returns None at
+    # its proposal stage; both fall through to the default, which copies the decoder's leading rows
+    import torch
+
+    from fsn_example.plugin import ExampleAdapter
+
+    calls = []
+
+    class Declining(ExampleAdapter):
+        @hookimpl
+        def fsn_warm_start(self, model, decoder, horizon):
+            calls.append(horizon)
+            return None
+
+    manager = AdapterManager(Declining())
+    assert manager.implements("fsn_warm_start") and not manager.implements("fsn_decoder_call")
+    assert len(manager.hook.fsn_warm_start.get_hookimpls()) == 2  # the adapter's and the default
+    assert not AdapterManager("example").implements("fsn_warm_start")
+    decoder = manager.hook.fsn_build_decoder(model=example_model, horizon=12, stage=None)
+    assert manager.hook.fsn_warm_start(model=example_model, decoder=decoder, horizon=12, stage=None) is True
+    assert calls == [12]
+    source = example_model.decoder.state_dict()
+    for key, value in decoder.state_dict().items():  # equal shapes copied, the output layer's leading rows
+        assert torch.equal(value, source[key][: value.shape[0]] if value.shape != source[key].shape else source[key])
+
+
 def test_fsn_select_agents_is_required_for_an_agent_separable_decoder_only(example_model):
     import dataclasses
 

@@ -257,7 +257,7 @@ def test_samples_transformed_on_the_fly_equal_those_kept_in_memory(synthetic_dat
 
     from fsn_plugin.data.cache import SceneCache, make_reader, prepare
     from fsn_plugin.plugins import AdapterManager
-    from fsn_plugin.protocol.runner import SampleSet
+    from fsn_plugin.protocol.samples import SampleSet
 
     reader = make_reader("argoverse1", map_dir=synthetic_data / "map_files")
     prepare(reader, reader.files(synthetic_data / "val" / "data")[:6], tmp_path / "cache", progress=False,

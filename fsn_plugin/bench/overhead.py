@@ -110,11 +110,6 @@ def bench_overhead(adapter: str = "hivt", quick: bool = False, device: str = "cp
     def plain_step(batch, _):  # the backbone's own forward and loss, as its trainer would run them
         output = plain(batch if isinstance(batch, torch.Tensor) else copy.copy(batch))
         terms = manager.hook.fsn_backbone_loss(model=plain, batch=batch, output=output, horizon=horizon)
-        if terms is None:
-            agents = manager.hook.fsn_targets(model=plain, batch=batch).future.shape[0]
-            terms = manager.hook.fsn_loss(model=plain, batch=batch, output=output,
-                                          index=torch.arange(agents, device=device), horizon=horizon,
-                                          stage=stage)
         return terms["reg"] + terms["cls"], plain_opt
 
     def fsn_step(batch, batch_labels):  # through FSNModel.forward, as the protocol (and DDP) trains it

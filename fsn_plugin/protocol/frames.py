@@ -3,7 +3,7 @@
 An adapter predicts in a frame of its own per scene (HiVT: centred on and rotated to an agent). The
 toolkit recovers it from the data: the least-squares rotation and translation (Kabsch) that carry the
 scene's observed positions of a scored agent (and the last positions of the others) onto the target's
-histories of the same agents (`Protocol._scene_frame` picks the agents). It serves
+histories of the same agents (`fsn_plugin.protocol.figures.scene_frame` picks the agents). It serves
 the scene figures (lanes drawn in the prediction frame) and the city-frame predictions of ``fsn eval``.
 """
 from __future__ import annotations

@@ -66,7 +66,7 @@ class Harness:
         self.seed: int | None = None  # the seed being trained: orig() is its base (base_seeds)
         self._labels: dict[str, dict] = {}
         self.history_steps = int(protocol.val.scenes[0].num_observed)
-        if not protocol.manager.hook.fsn_truncate_history.get_hookimpls():
+        if not protocol.manager.implements("fsn_truncate_history"):
             raise PluginError(f"adapter {protocol.manager.name!r} has no fsn_truncate_history hook: a comparison "
                               "run needs it to evaluate and train at shorter observation lengths")
 

@@ -27,7 +27,6 @@ and resumes an interrupted training from its last epoch checkpoint, so it ends w
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import shutil
 import time
@@ -37,23 +36,23 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
 from fsn_plugin.baselines import constant_velocity
 from fsn_plugin.config import DEFAULTS, ConfigError, eval_metrics
-from fsn_plugin.data.cache import SceneCache, make_reader, prepare
+from fsn_plugin.data.cache import SceneCache, prepare
 from fsn_plugin.horizons import round_up
 from fsn_plugin.io import atomic_torch_save, atomic_write_json, load_checkpoint
 from fsn_plugin.metrics import agent_errors
 from fsn_plugin.nn import APMHead
 from fsn_plugin.plugins import PROTOCOL_HOOKS, RETROFIT_HOOKS, AdapterManager, PluginError, get_score
-from fsn_plugin.progress import progress_bar
 from fsn_plugin.protocol.engine import Engine, default_dtype, precision_dtype
 from fsn_plugin.protocol.evaluate import Evaluated, evaluate, read_columns, sample_groups, write_columns
-from fsn_plugin.protocol.frames import RigidFrame, fit_frame, matched_by_distance
+from fsn_plugin.protocol.figures import figure_collector, scene_frame
 from fsn_plugin.protocol.gate import control_minus_base, focal_minfde, gate
 from fsn_plugin.protocol.harness import run_comparison
 from fsn_plugin.protocol.manifest import Manifest
+from fsn_plugin.protocol.samples import SampleSet, dev_scenes, split_reader, train_folders
 from fsn_plugin.protocol.submission import write_submissions
 from fsn_plugin.protocol.training import Convergence, fit, load_trained, outcome, stage_seed
 from fsn_plugin.backbone import BackboneView, adapter_spec
@@ -62,49 +61,6 @@ from fsn_plugin.score.scores import horizon_labels, horizon_scores
 from fsn_plugin.types import Prediction, move_batch
 
 Labels = list[torch.Tensor]  # one [n_i] long tensor per sample: label horizon per agent, -1 for none
-
-
-class SampleSet(Dataset):
-    """The backbone samples of one split: ``set[i] = (i, sample)``.
-
-    ``in_memory`` transforms every scene once up front (small splits); otherwise each sample is
-    transformed from the scene cache when it is asked for (in the DataLoader's workers).
-    """
-
-    def __init__(self, scenes: SceneCache, transform: Callable, in_memory: bool, progress: bool) -> None:
-        self.scenes, self.transform = scenes, transform
-        self.samples = [transform(scenes[i]) for i in progress_bar(range(len(scenes)), enabled=progress, leave=False,
-                                                                   desc=f"transform {scenes.cache_dir.name}")] \
-            if in_memory else None
-
-    def __len__(self) -> int:
-        return len(self.scenes)
-
-    def __getitem__(self, index: int):
-        return index, self.samples[index] if self.samples is not None else self.transform(self.scenes[index])
-
-
-def split_reader(config: dict, data_format: str, map_dir: str | Path, **options: Any):
-    """The reader of ``data_format`` with the run's data options: the lanes radius and, for INTERACTION
-    recordings, ``data.window_stride`` (a run written before the key: 10)."""
-    if data_format == "interaction":
-        options["window_stride"] = config["data"].get("window_stride", 10)
-    return make_reader(data_format, map_dir=str(map_dir), radius_m=config["data"]["radius_m"], **options)
-
-
-def train_folders(config: dict) -> list[str]:
-    """``data.train`` as a list of folders (it may name one)."""
-    folders = config["data"]["train"]
-    return [folders] if isinstance(folders, str) else list(folders)
-
-
-def dev_scenes(scene_ids: list[str], fraction: float) -> np.ndarray:
-    """[scenes] bool: the scenes of the dev split, those whose id hashes (the first 8 bytes of SHA-256 of
-    ``dev/<id>``) below ``fraction`` of the range: about that share of any set of scenes, the same for every
-    seed, run and machine. Scenes that share data pass their group as the id (the windows of a recording:
-    held out or trained on together)."""
-    return np.array([int.from_bytes(hashlib.sha256(f"dev/{sid}".encode()).digest()[:8], "big") < fraction * 2 ** 64
-                     for sid in scene_ids], dtype=bool)
 
 
 def variant_name(score: str, kl: bool) -> str:
@@ -747,71 +703,12 @@ class Protocol:
                 "it_model_of": {h: int(round_up(torch.tensor([h]), it)[0]) for h in self.cfg["horizons"]["table"]},
                 "seeds": self.seeds, "ablation_seeds": self.ablation_seeds, "metrics": eval_metrics(self.cfg)}
 
-    def _figure_collector(self, samples: SampleSet, key: str, figures: list) -> Callable:
-        """Keeps the first scene of each batch predicted by ``key`` until ``output.scene_figures`` are kept."""
-        wanted = self.cfg["output"]["scene_figures"]
-
-        def collect(model, index, target, pred, chosen):
-            if model != key or len(figures) >= wanted:
-                return
-            rows = torch.nonzero(target.scene == target.scene[0]).squeeze(1)
-            pick = lambda t: None if t is None else t[rows].cpu().tolist()  # noqa: E731
-            figures.append({"history": pick(target.history), "history_valid": pick(target.history_valid),
-                            "future": pick(target.future), "valid": pick(target.valid), "traj": pick(pred.traj),
-                            "probs": pick(pred.probs), "horizon": pick(chosen), "focal": pick(target.eval_mask),
-                            "lanes": self._lanes(samples.scenes[index[0]], target, rows)})
-        return collect
-
-    @staticmethod
-    def _scene_frame(scene, target, rows: torch.Tensor, tol_m: float = 0.05) -> RigidFrame | None:
-        """The map from ``scene``'s city frame to the prediction frame of its batch ``rows``.
-
-        Anchored on the scored row (``Target.eval_mask``) whose history spans most, it is fitted, for each
-        scored track of the scene (``Scene.scored``, else ``Scene.focal``) as the anchor's counterpart, on the
-        anchor's history and on the other agents' last observed positions, each matched to a scene track by
-        its distance to the anchor; the fit that carries these points within ``tol_m`` (m) of each other, and
-        closest, wins. None: no history in the targets, no scored row, or no fit that close (points that span
-        too little to fix a rotation)."""
-        scored = torch.nonzero(target.eval_mask[rows]).squeeze(1).tolist()
-        if target.history is None or not scored:
-            return None
-        history = target.history[rows].cpu().double().numpy()  # [n, H, 2]
-        history[~target.history_valid[rows].cpu().numpy()] = float("nan")
-        now = scene.num_observed - 1
-        world = scene.positions[:, : scene.num_observed][:, -history.shape[1]:]  # [m, H, 2]
-        spread = [np.nanmax(np.linalg.norm(history[i] - np.nanmean(history[i], 0), axis=1), initial=0.0)
-                  for i in scored]
-        anchor = scored[int(np.nanargmax(spread))]
-        mine = history[anchor]
-        best, best_error = None, tol_m
-        for j in np.flatnonzero(scene.scored if scene.scored.any() else scene.focal):
-            pairs = matched_by_distance(history[:, -1], mine[-1], scene.positions[:, now], scene.positions[j, now])
-            frame_points = np.concatenate([mine, history[[i for i, _ in pairs], -1]])
-            world_points = np.concatenate([world[j], scene.positions[[k for _, k in pairs], now]])
-            frame = fit_frame(world_points, frame_points)
-            if frame is None:
-                continue
-            error = np.nanmax(np.linalg.norm(frame.to_frame(world_points) - frame_points, axis=1))
-            if error < best_error:
-                best, best_error = frame, error
-        return best
-
-    def _lanes(self, scene, target, rows, reach_m: float = 80.0) -> list | None:
-        """The scene's lanes within ``reach_m`` of its focal agent, in the prediction frame (None if the
-        frame cannot be recovered)."""
-        frame = self._scene_frame(scene, target, rows)
-        if frame is None:
-            return None
-        world = scene.positions[int(scene.focal.argmax()), : scene.num_observed]
-        centre = frame.to_frame(world[np.isfinite(world).all(1)][-1])
-        lanes = [frame.to_frame(scene.lanes.centerline(k)) for k in range(len(scene.lanes))]
-        return [lane.tolist() for lane in lanes if np.linalg.norm(lane - centre, axis=1).min() < reach_m]
-
     def _evaluate_into(self, models: dict, samples: SampleSet, labels: dict[str, Labels], out_dir: Path) -> None:
         """Evaluate every model on ``samples``: ``per_agent.npz`` and the scene figures (``figures.json``)."""
         main = variant_name(self.cfg["labels"]["score"], True)
         figures: list = []
-        collect = self._figure_collector(samples, f"FSN/{main}/s{min(models['variants'][main]['fsn'])}", figures)
+        collect = figure_collector(samples, f"FSN/{main}/s{min(models['variants'][main]['fsn'])}", figures,
+                                   self.cfg["output"]["scene_figures"])
         columns = evaluate(self._evaluated(models), self.eval_batches(samples, shard=True), models["ir"].targets,
                            self.eval_horizons, {s: labels[s] for s in self._scores()}, collect,
                            joint=eval_metrics(self.cfg) == "joint", groups=sample_groups(samples.scenes))
@@ -938,7 +835,7 @@ class Protocol:
             frames = []
             for n, i in enumerate(index):
                 scene, rows = samples.scenes[i], torch.nonzero(target.scene == n).squeeze(1)
-                frame = self._scene_frame(scene, target, rows)
+                frame = scene_frame(scene, target, rows)
                 unknown += frame is None
                 frames += [frame] * sizes[n]
                 keep("scene_id", np.array([scene.scene_id] * sizes[n]))

@@ -114,7 +114,7 @@ class FLN(Strategy):
                               f"2..{harness.history_steps}, got {lengths!r}")
         if options["divergence"] not in ("mse", "kl"):
             raise ConfigError(f"config: 'fln.divergence' must be mse or kl, got {options['divergence']!r}")
-        if options["adapt"] and not harness.manager.hook.fsn_length_specific.get_hookimpls():
+        if options["adapt"] and not harness.manager.implements("fsn_length_specific"):
             raise PluginError(f"adapter {harness.manager.name!r} has no fsn_length_specific hook (fln.adapt "
                               "needs it; set fln.adapt: false to train FLN without FlexiLength Adaptation)")
 
