@@ -8,6 +8,7 @@ import time
 from importlib import resources
 from pathlib import Path
 
+from fsn_plugin.bench import BENCHES
 from fsn_plugin.config import ConfigError
 from fsn_plugin.data.scene import DataError
 from fsn_plugin.io import CheckpointError
@@ -214,7 +215,7 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_prepare)
 
     p = sub.add_parser("bench", help="benchmarks that print side-by-side ratios")
-    p.add_argument("what", choices=["frechet", "data", "overhead", "train", "precision"], help="what to measure")
+    p.add_argument("what", choices=list(BENCHES), help="what to measure")
     p.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
     p.add_argument("--adapter", default="hivt", help="overhead, train, precision: the backbone")
     p.add_argument("--device", default="cpu", help="overhead, precision: cpu or cuda")

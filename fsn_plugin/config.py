@@ -454,33 +454,6 @@ def load_config(source: str | Path | dict | None = None, overrides: list[str] = 
 # the equal-compute controls a comparison may name: orig+ft (1 pass) and orig+ft<p>x, p >= 2
 CONTROL = re.compile(r"orig\+ft(?:([2-9]|[1-9]\d+)x)?")
 
-# the keys that determine the output of a stage; any other stage depends on every key but PRESENTATION
-DATA_KEYS = ("data.format", "data.train", "data.val", "data.map_dir", "data.radius_m", "data.window_stride", "data.max_train",
-             "data.max_val", "data.lenient", "data.cache", "converge.dev_fraction")
-BACKBONE_KEYS = DATA_KEYS + ("seed", "device", "adapter", "model", "backbone_stage", "horizons.future", "train",
-                             "converge")  # IR, IT
-
-
-# what only the comparison's evaluation reads: no training stage depends on them
-MATRIX_KEYS = ("strategies", "compare.lengths", "compare.reference")
-
-
-def stage_keys(stage: str, config: dict) -> dict[str, Any]:
-    """``{dotted key: value}`` of the keys that determine the output of ``stage`` (a section names its keys).
-
-    A strategy's section (``lakd.*``) determines only the stages named after it (``lakd_s0``,
-    ``lakd_s0_labels``, ...) and the comparison's ``matrix``; :data:`MATRIX_KEYS` only ``matrix``.
-    """
-    names = DATA_KEYS if stage == "data" else BACKBONE_KEYS if re.fullmatch(r"ir(_s\d+)?|it\d+", stage) else None
-    owner = stage.split("_")[0]
-    foreign = () if stage == "matrix" else \
-        MATRIX_KEYS + tuple(section for section in strategy_sections() if section != owner)
-    keys = [k for k in leaves(config) if k not in PRESENTATION and
-            (names is None or any(k == n or k.startswith(n + ".") for n in names)) and
-            not any(k == n or k.startswith(n + ".") for n in foreign)]
-    return {k: get(config, k) for k in keys}
-
-
 def config_hash(config: dict) -> str:
     """A short hash of everything that changes results (not presentation or parallelism keys)."""
     relevant = copy.deepcopy(config)

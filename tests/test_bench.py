@@ -88,23 +88,16 @@ def _positive(cell: str) -> float:
     return value
 
 
-def test_bench_train_prints_both_comparisons_with_consistent_positive_numbers(real_data, tmp_path, monkeypatch):
-    # the quick run on real Argoverse 1 batches, without an official checkout (its row says so)
+def test_bench_train_prints_the_scaling_with_consistent_positive_numbers(real_data):
+    # the quick run on real Argoverse 1 batches: 1 process against 2
     from fsn_plugin.bench import train
     from fsn_plugin.plugins import PluginError
 
-    monkeypatch.delenv("FSN_HIVT_REPO", raising=False)
     with pytest.raises(PluginError, match="adapter 'example' is not supported"):
         train.bench_train("example", quick=True)
-    with pytest.raises(PluginError, match=f"FSN_HIVT_REPO={tmp_path}: .*not a HiVT checkout"):
-        train._official(str(tmp_path))
     text = train.bench_train(quick=True)
     print(text)
     rows = _bench_rows(text)
-    ours = rows["fsn_hivt"]
-    _positive(ours[1]), _positive(ours[2])
-    assert rows["official HiVT"][1].startswith("not measured: FSN_HIVT_REPO is not set")
-    assert ours[5].endswith("not measured")
     size = int(re.search(r"batches of (\d+) Argoverse 1", text).group(1))
     one, two = rows["1"], rows["2"]
     assert one[1] == two[1] and one[5] == "1.00x"
@@ -117,19 +110,37 @@ def test_bench_train_prints_both_comparisons_with_consistent_positive_numbers(re
     assert re.search(r"1-minute load average \d+\.\d before, \d+\.\d after", text)
 
 
+def test_the_hivt_adapters_bench_against_the_official_code_without_a_checkout(real_data, tmp_path, monkeypatch, capsys):
+    # the official HiVT comparison lives in the adapter package; without a checkout its row says so
+    from fsn_hivt import bench
+
+    monkeypatch.delenv("FSN_HIVT_REPO", raising=False)
+    with pytest.raises(Exception, match=f"FSN_HIVT_REPO={tmp_path}: .*not a HiVT checkout"):
+        bench._official(str(tmp_path))
+    monkeypatch.setenv("FSN_HIVT_REPO", str(tmp_path))
+    assert bench.main(["--quick"]) == 2 and "not a HiVT checkout" in capsys.readouterr().err
+    monkeypatch.delenv("FSN_HIVT_REPO")
+    text = bench.bench_official(quick=True)
+    rows = _bench_rows(text)
+    ours = rows["fsn_hivt"]
+    _positive(ours[1]), _positive(ours[2])
+    assert rows["official HiVT"][1].startswith("not measured: FSN_HIVT_REPO is not set")
+    assert ours[5].endswith("not measured")
+
+
 def test_bench_train_against_the_official_hivt(real_data):
     if not os.environ.get("FSN_HIVT_REPO"):
         pytest.skip("set FSN_HIVT_REPO to an official HiVT checkout to time it beside ours")
-    from fsn_plugin.bench import train
+    from fsn_hivt import bench
 
-    text = train.bench_train(quick=True)
+    text = bench.bench_official(quick=True)
     print(text)
     rows = _bench_rows(text)
     ours, official = rows["fsn_hivt"], rows["official HiVT"]
     ratio = _positive(ours[3])
     assert abs(ratio - _positive(ours[1]) / _positive(official[1])) <= 0.01 + 0.01 * ratio
     _positive(official[2]), _positive(ours[4])
-    assert ours[5].endswith("met" if ratio <= train.OFFICIAL_GOAL else "missed")
+    assert ours[5].endswith("met" if ratio <= bench.OFFICIAL_GOAL else "missed")
     assert float(re.search(r"\|difference\| (\S+)\)", text).group(1)) < 1e-5
 
 

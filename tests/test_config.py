@@ -131,7 +131,8 @@ def test_yaml_errors_are_one_line_with_line_and_column(tmp_path, text, where):
 
 
 def test_stage_keys_cover_what_determines_each_stage():
-    from fsn_plugin.config import PRESENTATION, leaves, stage_keys
+    from fsn_plugin.config import PRESENTATION, leaves
+    from fsn_plugin.protocol.manifest import stage_keys
 
     config = load_config({})
     data, ir, it, fsn = (stage_keys(s, config) for s in ("data", "ir", "it10", "fsn_frechet_kl"))

@@ -4,7 +4,8 @@ imports are for annotations only and left out):
 - no import circle between fsn_plugin's modules (a package's ``__init__`` re-exporting its modules is not one);
 - the core (everything but ``protocol/``, ``strategies/``, ``bench/`` and ``cli.py``) imports none of those and
   no adapter package: a backbone reaches the core through the plugin registry only;
-- the protocol and the strategies import no adapter package either.
+- the protocol, the strategies, the benchmarks and the commands import no adapter package either: fsn_plugin
+  reaches a backbone through the plugin registry only.
 """
 from __future__ import annotations
 
@@ -71,7 +72,7 @@ def test_the_core_imports_neither_the_protocol_nor_an_adapter():
     for path in PACKAGE.rglob("*.py"):
         name = module_name(path)
         names = imported(path)
-        assert not {m for m in names if m.split(".")[0] in ADAPTERS} or name.startswith("fsn_plugin.bench"), \
+        assert not {m for m in names if m.split(".")[0] in ADAPTERS}, \
             (name, sorted(m for m in names if m.split(".")[0] in ADAPTERS))
         if not name.startswith(UPPER):
             assert not {m for m in names if m.startswith(UPPER)}, (name, sorted(m for m in names if m.startswith(UPPER)))

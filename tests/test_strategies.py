@@ -115,7 +115,7 @@ def test_bad_strategy_options_are_refused_before_anything_trains(synthetic_data,
 def test_each_stage_depends_on_its_own_strategy_section_only(synthetic_data, tmp_path):
     """Trimming the evaluated lengths or changing LaKD's keys retrains nothing of FSN or FLN; a paper-protocol
     stage recorded before strategies existed still matches."""
-    from fsn_plugin.config import stage_keys
+    from fsn_plugin.protocol.manifest import stage_keys
 
     config = load_config(comparison_config(synthetic_data, tmp_path))
     lakd, fln, labels, matrix = (set(stage_keys(s, config)) for s in ("lakd_s0", "fln_s0", "labels", "matrix"))

@@ -3,35 +3,29 @@
 ``frechet``: the exact Fréchet kernel against reference libraries and the machine's own ceiling, and
 the time to label Argoverse 1 (:mod:`.frechet`); ``data``: preprocessing and cached loading
 (:mod:`.data`); ``overhead``: FSN's training-step, memory and inference cost over a backbone
-(:mod:`.overhead`); ``train``: HiVT's training step against the official code, and its 1- against
-2-process data-parallel throughput (:mod:`.train`); ``precision``: FSN-HiVT's training step at each
-Fabric precision, the GPU check of the training engine (:mod:`.precision`).
+(:mod:`.overhead`); ``train``: HiVT's 1- against 2-process data-parallel throughput (:mod:`.train`;
+the step against the official HiVT is the adapter's: ``python -m fsn_hivt.bench``); ``precision``:
+FSN-HiVT's training step at each Fabric precision, the GPU check of the training engine (:mod:`.precision`).
 """
 from __future__ import annotations
 
+import importlib
+from collections.abc import Callable
+
+# name -> (module, function, the function's keyword arguments from the CLI's); imported when asked for
+BENCHES: dict[str, tuple[str, str, Callable]] = {
+    "frechet": ("fsn_plugin.bench.frechet", "bench_frechet", lambda a: {"quick": a.quick}),
+    "data": ("fsn_plugin.bench.data", "bench_data", lambda a: {"quick": a.quick}),
+    "overhead": ("fsn_plugin.bench.overhead", "bench_overhead",
+                 lambda a: {"adapter": a.adapter, "quick": a.quick, "device": a.device, "model": dict(a.model),
+                            "stage": a.stage}),
+    "train": ("fsn_plugin.bench.train", "bench_train", lambda a: {"adapter": a.adapter, "quick": a.quick}),
+    "precision": ("fsn_plugin.bench.precision", "bench_precision",
+                  lambda a: {"adapter": a.adapter, "device": a.device, "steps": a.steps, "quick": a.quick}),
+}
+
 
 def run(what: str, args) -> None:
-    """Run the benchmark ``what`` with the CLI's arguments and print its table."""
-    if what == "frechet":
-        from fsn_plugin.bench.frechet import bench_frechet
-
-        print(bench_frechet(quick=args.quick))
-    elif what == "data":
-        from fsn_plugin.bench.data import bench_data
-
-        print(bench_data(quick=args.quick))
-    elif what == "overhead":
-        from fsn_plugin.bench.overhead import bench_overhead
-
-        print(bench_overhead(args.adapter, quick=args.quick, device=args.device, model=dict(args.model),
-                             stage=args.stage))
-    elif what == "train":
-        from fsn_plugin.bench.train import bench_train
-
-        print(bench_train(args.adapter, quick=args.quick))
-    elif what == "precision":
-        from fsn_plugin.bench.precision import bench_precision
-
-        print(bench_precision(args.adapter, device=args.device, steps=args.steps, quick=args.quick))
-    else:  # argparse restricts the choices
-        raise ValueError(what)
+    """Run the benchmark ``what`` (a key of :data:`BENCHES`) with the CLI's arguments and print its table."""
+    module, function, arguments = BENCHES[what]
+    print(getattr(importlib.import_module(module), function)(**arguments(args)))

@@ -1,14 +1,9 @@
-"""``fsn bench train --adapter hivt``: HiVT's training step against the official code, and data-parallel scaling.
+"""``fsn bench train --adapter hivt``: HiVT's training step, 1 process against 2 (data-parallel scaling).
 
 A training step is: forward, HiVT's loss (Laplace NLL of the best mode plus soft-target cross-entropy),
 backward, AdamW step. Batches are real Argoverse 1 train sequences through the adapter's
-``fsn_transform`` and ``fsn_collate``; every number below comes from this one run.
-
-Against the official HiVT (when ``$FSN_HIVT_REPO`` names a checkout of github.com/ZikangZhou/HiVT): the
-authors' LightningModule (HiVT-64, its ``training_step``, ``self.log`` made a no-op since no Trainer
-runs it) and this project's HiVT with the same weights (``load_state_dict(strict=True)``) and its loss
-through the adapter's ``fsn_loss`` over every agent. Steps alternate between the two on the same
-batches, a warm-up round first; medians of wall-clock and of CPU time (this process, all threads).
+``fsn_transform`` and ``fsn_collate``; every number below comes from this one run. (The same step against
+the official HiVT is the HiVT adapter's own benchmark: ``python -m fsn_hivt.bench``.)
 
 Data-parallel scaling: this project's step under DistributedDataParallel (gloo on loopback), one torch
 thread per process, 1 process against 2, each process stepping through batches of the same size; the
@@ -30,9 +25,8 @@ import torch.multiprocessing as mp
 from fsn_plugin.bench._common import HIVT_LR, HIVT_WEIGHT_DECAY, av1_train_batches
 from fsn_plugin.plugins import AdapterManager, PluginError
 
-OFFICIAL_GOAL = 0.8  # ours / official training-step time, at most
 SCALING_GOAL = 1.6  # 2-process / 1-process throughput, at least
-def _our_loss(manager: AdapterManager, model, batch, forward=None) -> torch.Tensor:
+def hivt_loss(manager: AdapterManager, model, batch, forward=None) -> torch.Tensor:
     """HiVT's loss of ``model`` on ``batch`` through the adapter (every agent, the full horizon); ``forward``
     (default ``model``) runs the forward pass, e.g. a DistributedDataParallel wrapper of ``model``."""
     output = (forward or model)(batch)
@@ -42,7 +36,7 @@ def _our_loss(manager: AdapterManager, model, batch, forward=None) -> torch.Tens
     return terms["reg"] + terms["cls"]
 
 
-def _timed_step(loss_fn, optimizer) -> tuple[float, float]:
+def timed_step(loss_fn, optimizer) -> tuple[float, float]:
     """(wall, CPU) seconds of one step: ``loss_fn()`` (forward and loss), backward, optimizer step."""
     wall, cpu = time.perf_counter(), time.process_time()
     loss = loss_fn()
@@ -50,73 +44,6 @@ def _timed_step(loss_fn, optimizer) -> tuple[float, float]:
     loss.backward()
     optimizer.step()
     return time.perf_counter() - wall, time.process_time() - cpu
-
-
-def _official(repo: str):
-    """The official checkout at ``repo`` imported in isolation (:func:`fsn_hivt.official.import_official`).
-
-    Raises:
-        PluginError: ``repo`` is no HiVT checkout or cannot be imported (Lightning missing); names the variable.
-    """
-    from fsn_hivt.official import OfficialHiVTError, import_official
-
-    try:
-        return import_official(repo)
-    except OfficialHiVTError as error:
-        raise PluginError(f"FSN_HIVT_REPO={repo}: {error}") from None
-
-
-def _against_official(manager: AdapterManager, options: dict, batches: list, rounds: int, official) -> list[str]:
-    """The markdown rows comparing our training step with that of ``official`` (an imported checkout, see
-    :func:`_official`), or ours alone and why where ``official`` is None."""
-    from fsn_hivt.official import official_hparams
-
-    torch.manual_seed(0)
-    ours = manager.hook.fsn_build_model(options=options, horizon=options["future_steps"])
-    steps = {"ours": (ours, lambda batch: _our_loss(manager, ours, batch.clone()))}
-    if official is not None:
-        theirs = official.HiVT(**official_hparams(embed_dim=ours.embed_dim))
-        theirs.log = lambda *args, **kwargs: None  # Lightning's logging needs a Trainer
-        ours.load_state_dict(theirs.state_dict(), strict=True)
-        # the official forward rotates batch.y in place: every step gets its own copy (ours too, alike)
-        steps = {"official": (theirs, lambda batch: theirs.training_step(batch.clone(), 0)), **steps}
-        theirs.eval()
-        ours.eval()
-        with torch.no_grad():  # dropout off: the two losses on the first batch agree
-            losses = {name: float(step(batches[0])) for name, (_, step) in steps.items()}
-    times = {name: {"wall": [], "cpu": []} for name in steps}
-    optimizers = {}
-    for name, (model, _) in steps.items():
-        model.train()
-        optimizers[name] = torch.optim.AdamW(model.parameters(), lr=HIVT_LR, weight_decay=HIVT_WEIGHT_DECAY)
-    for round_ in range(rounds + 1):  # round 0 warms up
-        for batch in batches:
-            for name, (_, step) in steps.items():
-                wall, cpu = _timed_step(lambda: step(batch), optimizers[name])
-                if round_:
-                    times[name]["wall"].append(wall)
-                    times[name]["cpu"].append(cpu)
-    median = {name: {clock: statistics.median(values) for clock, values in clocks.items()}
-              for name, clocks in times.items()}
-    lines = [f"Training step against the official HiVT: same batches, alternating, median of "
-             f"{len(times['ours']['wall'])} steps each after a warm-up round; torch threads {torch.get_num_threads()}",
-             "", "| implementation | wall per step (s) | CPU per step (s) | ours / official, wall | "
-             "ours / official, CPU | goal |", "|---|---|---|---|---|---|"]
-    ours_cells = f"{median['ours']['wall']:.3f} | {median['ours']['cpu']:.3f}"
-    if official is None:
-        lines += ["| official HiVT | not measured: FSN_HIVT_REPO is not set (the path of a checkout of "
-                  "github.com/ZikangZhou/HiVT) | | | | |",
-                  f"| fsn_hivt (this project) | {ours_cells} | not measured | not measured | "
-                  f"<= {OFFICIAL_GOAL}x (wall): not measured |"]
-        return lines
-    wall, cpu = (median["ours"][clock] / median["official"][clock] for clock in ("wall", "cpu"))
-    lines += [f"| official HiVT ({official.repo}) | {median['official']['wall']:.3f} | {median['official']['cpu']:.3f} "
-              "| | | |",
-              f"| fsn_hivt (this project) | {ours_cells} | {wall:.2f}x | {cpu:.2f}x | <= {OFFICIAL_GOAL}x (wall): "
-              f"{'met' if round(wall, 2) <= OFFICIAL_GOAL else 'missed'} |", "",
-              f"loss on the first batch, dropout off, same weights: ours {losses['ours']:.6f}, official "
-              f"{losses['official']:.6f} (|difference| {abs(losses['ours'] - losses['official']):.1e})"]
-    return lines
 
 
 def _free_port() -> int:
@@ -141,7 +68,7 @@ def _rank_main(rank: int, world: int, port: int, adapter: str, options: dict, sh
 
         def step(i: int) -> None:
             batch = shares[rank][i % len(shares[rank])]
-            _timed_step(lambda: _our_loss(manager, model, batch, forward), optimizer)
+            timed_step(lambda: hivt_loss(manager, model, batch, forward), optimizer)
 
         for i in range(warmup):
             step(i)
@@ -172,27 +99,23 @@ def _data_parallel(adapter: str, options: dict, batches: list, warmup: int, step
 
 
 def bench_train(adapter: str = "hivt", quick: bool = False) -> str:
-    """Both comparisons as markdown text: the training step against the official HiVT (when
-    ``$FSN_HIVT_REPO`` is set) and the 1- against 2-process data-parallel throughput.
+    """The 1- against 2-process data-parallel throughput of a HiVT training step, as markdown text.
 
     Raises:
-        PluginError: ``adapter`` is not ``hivt``, or ``$FSN_HIVT_REPO`` is no importable HiVT checkout.
+        PluginError: ``adapter`` is not ``hivt``.
         DataError: the shared Argoverse 1 train sample is missing or too small.
     """
     if adapter != "hivt":
-        raise PluginError(f"bench train: adapter {adapter!r} is not supported (only 'hivt': the comparison is "
-                          "against the official HiVT)")
+        raise PluginError(f"bench train: adapter {adapter!r} is not supported (only 'hivt': the step is HiVT's "
+                          "loss over every agent)")
     load_before = os.getloadavg()[0]
-    repo = os.environ.get("FSN_HIVT_REPO")
-    official = _official(repo) if repo else None
     manager = AdapterManager(adapter)
     options = manager.hook.fsn_model_options()
     count, size = (2, 2) if quick else (4, 8)  # batches (an even number: half per process of 2) and sequences
     batches = av1_train_batches(manager, options, count, size)
     agents = statistics.mean(b.num_nodes for b in batches)
     lines = [f"adapter {adapter} (HiVT-{options['embed_dim']}) on CPU: {count} batches of {size} Argoverse 1 train "
-             f"sequences ({agents:.0f} agents per batch on average); step = forward, HiVT's loss, backward, AdamW", ""]
-    lines += _against_official(manager, options, batches, 1 if quick else 3, official)
+             f"sequences ({agents:.0f} agents per batch on average); step = forward, HiVT's loss, backward, AdamW"]
     warmup, steps = (1, 2) if quick else (2, 2 * count)
     scaling = _data_parallel(adapter, options, batches, warmup, steps)
     ratio = scaling[2]["samples_per_s"] / scaling[1]["samples_per_s"]
@@ -207,7 +130,6 @@ def bench_train(adapter: str = "hivt", quick: bool = False) -> str:
         lines.append(f"| {world} | {steps} | {result['wall']:.3f} | {result['cpu_per_step']:.3f} | "
                      f"{result['samples_per_s']:.2f} | {result['samples_per_s'] / scaling[1]['samples_per_s']:.2f}x "
                      f"| {goal} |")
-    lines += ["", f"threads: torch {torch.get_num_threads()} in the official comparison, 1 per process in the "
-              f"data-parallel run; cores {os.cpu_count()}; 1-minute load average {load_before:.1f} before, "
+    lines += ["", f"threads: 1 per process; cores {os.cpu_count()}; 1-minute load average {load_before:.1f} before, "
               f"{os.getloadavg()[0]:.1f} after (above {os.cpu_count()}: other jobs shared the cores)"]
     return "\n".join(lines)

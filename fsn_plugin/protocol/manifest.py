@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import json
 import platform
+import re
 import time
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from fsn_plugin.config import DEFAULTS, ConfigError, config_hash, get, leaves, stage_keys
+from fsn_plugin.config import DEFAULTS, PRESENTATION, ConfigError, config_hash, get, leaves, strategy_sections
 from fsn_plugin.io import atomic_write_json
 
 PACKAGES = ("fsn-plugin", "torch", "torch-geometric", "numpy", "numba", "pluggy")
@@ -49,10 +50,37 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+# the keys that determine the output of a stage; any other stage depends on every key but PRESENTATION
+DATA_KEYS = ("data.format", "data.train", "data.val", "data.map_dir", "data.radius_m", "data.window_stride", "data.max_train",
+             "data.max_val", "data.lenient", "data.cache", "converge.dev_fraction")
+BACKBONE_KEYS = DATA_KEYS + ("seed", "device", "adapter", "model", "backbone_stage", "horizons.future", "train",
+                             "converge")  # IR, IT
+
+
+# what only the comparison's evaluation reads: no training stage depends on them
+MATRIX_KEYS = ("strategies", "compare.lengths", "compare.reference")
+
+
+def stage_keys(stage: str, config: dict) -> dict[str, Any]:
+    """``{dotted key: value}`` of the keys that determine the output of ``stage`` (a section names its keys).
+
+    A strategy's section (``lakd.*``) determines only the stages named after it (``lakd_s0``,
+    ``lakd_s0_labels``, ...) and the comparison's ``matrix``; :data:`MATRIX_KEYS` only ``matrix``.
+    """
+    names = DATA_KEYS if stage == "data" else BACKBONE_KEYS if re.fullmatch(r"ir(_s\d+)?|it\d+", stage) else None
+    owner = stage.split("_")[0]
+    foreign = () if stage == "matrix" else \
+        MATRIX_KEYS + tuple(section for section in strategy_sections() if section != owner)
+    keys = [k for k in leaves(config) if k not in PRESENTATION and
+            (names is None or any(k == n or k.startswith(n + ".") for n in names)) and
+            not any(k == n or k.startswith(n + ".") for n in foreign)]
+    return {k: get(config, k) for k in keys}
+
+
 class Manifest:
     """``<run>/manifest.json``, rewritten atomically on every change.
 
-    Each stage records the values of the config keys that determine it (:func:`fsn_plugin.config.stage_keys`)
+    Each stage records the values of the config keys that determine it (:func:`stage_keys`)
     and the fingerprint of the code that ran it (:func:`code_fingerprint`). Reopening a run folder with
     another config keeps the stages whose keys are unchanged (a key added to the defaults since a stage ran
     counts as unchanged at its default) and runs the others again, each named in one line; a finished run
