@@ -291,5 +291,6 @@ def test_the_refine_stage_trains_and_evaluates_through_the_cli(synthetic_data, t
     own, evaluated = np.load(run / "per_agent.npz"), np.load(run / "eval-again" / "per_agent.npz")
     assert sorted(own.files) == sorted(evaluated.files) and any("FSN" in name for name in own.files)
     for name in set(own.files) - {"sample", "group"}:  # the run scored the first 4 val scenes, fsn eval all 40
-        assert np.array_equal(own[name], evaluated[name][: len(own[name])], equal_nan=True), name
+        # in other batches (the eval's hold more scenes), so equal to float rounding, not bit for bit
+        assert np.allclose(own[name], evaluated[name][: len(own[name])], atol=1e-5, rtol=1e-6, equal_nan=True), name
     assert json.loads((run / "manifest.json").read_text())["config"]["backbone_stage"] == stage
