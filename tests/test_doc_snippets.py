@@ -2,8 +2,15 @@
 starts indented continues the class of the block before it (the tutorial writes one adapter across several
 blocks); each document's blocks run in order in one namespace, seeded with what its text says the reader
 already has: a backbone ``model`` and a ``batch`` (README: HiVT on real Argoverse 1 scenes; tutorial: the
-example backbone), and the tutorial's ``my_loss`` and the names its first block assumes."""
+example backbone), and the tutorial's ``my_loss`` and the names its first block assumes.
+
+Every shell block of every page runs too, in order in one scratch checkout per page, unless the line above
+it says why not (``<!-- not run by the suite: REASON -->``: minutes or hours, a GPU, placeholders)."""
+import os
 import re
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -25,6 +32,45 @@ def python_blocks(path: Path) -> list[tuple[int, str]]:
         else:
             units.append((line, code))
     return units
+
+
+SKIP = re.compile(r"<!-- not run by the suite: (.+?) -->")
+
+
+def shell_blocks(path: Path) -> list[tuple[int, str, str | None]]:
+    """(first line, commands, the reason it is not run or None) of each fenced shell block of ``path``."""
+    text, blocks = path.read_text(), []
+    for match in re.finditer(r"^[ \t]*```(?:bash|sh|shell|console)\n(.*?)^[ \t]*```", text, flags=re.S | re.M):
+        before = text[:match.start()].rstrip("\n").rsplit("\n", 1)[-1]
+        skip = SKIP.fullmatch(before.strip())
+        blocks.append((text[:match.start()].count("\n") + 2, textwrap.dedent(match.group(1)),
+                       skip.group(1) if skip else None))
+    return blocks
+
+
+def run_shell_blocks(path: Path, workspace: Path) -> int:
+    """Run ``path``'s shell blocks that are not marked, in order, from ``workspace`` (a scratch checkout:
+    the repository's ``adapters`` and ``tools`` linked in, the shared data beside it), with this
+    interpreter's ``fsn`` first on PATH; returns how many ran."""
+    workspace.mkdir(parents=True, exist_ok=True)
+    for name in ("adapters", "tools"):
+        if not (workspace / name).exists():
+            (workspace / name).symlink_to(ROOT / name)
+    shared = ROOT.parent / "shared"
+    if shared.is_dir() and not (workspace.parent / "shared").exists():
+        (workspace.parent / "shared").symlink_to(shared)
+    env = {key: value for key, value in os.environ.items() if not key.startswith("FSN_")}
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    ran = 0
+    for line, commands, skip in shell_blocks(path):
+        if skip is not None:
+            continue
+        done = subprocess.run(["bash", "-euo", "pipefail", "-c", commands], cwd=workspace, env=env,
+                              capture_output=True, text=True, timeout=300)
+        where = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path.name
+        assert done.returncode == 0, f"{where}, the shell block at line {line}: {done.stderr.strip()[-1500:]}"
+        ran += 1
+    return ran
 
 
 def run_blocks(path: Path, namespace: dict) -> int:
@@ -71,6 +117,24 @@ def test_a_block_that_no_longer_runs_is_named_by_its_line(tmp_path):
         run_blocks(page, {})
 
 
+def test_every_shell_block_of_every_page_runs_or_says_why_not(tmp_path):
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    ran = {page.name: run_shell_blocks(page, tmp_path / page.stem / "checkout") for page in pages}
+    assert ran["README.md"] == 1 and ran["adapter_tutorial.md"] == 1  # the toy workflow; fsn plugins
+    assert (tmp_path / "README" / "checkout" / "runs" / "try" / "eval-again" / "report.html").is_file()
+    skipped = [(page, line, reason) for page in pages for line, _, reason in shell_blocks(page) if reason is not None]
+    assert len(skipped) >= 10 and all(len(reason) > 10 for _, _, reason in skipped)
+
+
+def test_a_shell_block_that_no_longer_runs_is_named_by_its_line_and_a_marked_one_is_not_run(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("Text.\n\n<!-- not run by the suite: a GPU -->\n```bash\nexit 3\n```\n\n```bash\necho fine\n"
+                    "ls no-such-file\necho never\n```\n")
+    with pytest.raises(AssertionError, match=r"page.md, the shell block at line 9: .*no-such-file.*No such file"):
+        run_shell_blocks(page, tmp_path / "checkout")
+    assert [reason for _, _, reason in shell_blocks(page)] == ["a GPU", None]
+
+
 def test_the_site_builds_strictly_and_renders_in_a_browser(tmp_path):
     """``make docs``'s build (warnings are errors: a broken link or reference fails it), then the home page, the
     tutorial and the generated config reference in headless Chromium."""
@@ -93,11 +157,12 @@ def test_the_site_builds_strictly_and_renders_in_a_browser(tmp_path):
     for page, expected in ((site / "index.html", "Retrofit your model"),
                            (site / "adapter_tutorial" / "index.html", "Third worked example"),
                            (site / "reference" / "config" / "index.html", "fsn.route")):
-        dom = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", page.as_uri()],
-                             capture_output=True, text=True, timeout=120).stdout
-        assert expected in dom, page
+        done = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--enable-logging=stderr",
+                               "--v=0", "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+        assert expected in done.stdout, page
+        assert not [line for line in done.stderr.splitlines() if ":CONSOLE" in line], page  # no console message
     shot = tmp_path / "config.png"
     subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", f"--screenshot={shot}",
-                    "--window-size=1200,900", (site / "reference" / "config" / "index.html").as_uri()],
+                    "--window-size=1400,900", (site / "reference" / "config" / "index.html").as_uri()],
                    capture_output=True, timeout=120)
     assert shot.stat().st_size > 20_000  # a rendered page, not a blank one

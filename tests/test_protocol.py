@@ -354,6 +354,38 @@ def test_a_run_writes_a_self_contained_report_with_its_tables_curves_and_scenes(
     scenes = json.loads(re.search(r'<script type="application/json" id="scene-data">(.*?)</script>', page, re.S).group(1))
     assert len(scenes) == len(results["figures"]) > 0
     assert "the paper reports none for this backbone" in page  # the example backbone is no paper's
+    assert "APM horizon (columns) vs label (rows)" in page and f"{manifest['machine']}" in page
+    assert manifest["machine"].count("cores") == 1
+
+
+def test_the_scene_figures_hold_the_modes_of_ir_ir_ft_and_fsn_and_the_labels(finished):
+    """Each kept scene: FSN's modes ending at each agent's chosen horizon, IR's and IR+ft's over the whole
+    future, equal to those models' own predictions, and each agent's label from the labels stage."""
+    import numpy as np
+
+    run, _ = finished
+    results = json.loads((run / "results.json").read_text())
+    columns = np.load(run / "per_agent.npz")  # one row per agent in split order: the first scene's come first
+    for figure in results["figures"]:
+        assert figure["model"] == "FSN" and set(figure["modes"]) == {"IR", "IR+ft"}
+        n, future = len(figure["future"]), len(figure["future"][0])
+        for modes in figure["modes"].values():
+            traj = np.array(modes["traj"], dtype=float)
+            assert traj.shape[:3] == (n, len(figure["probs"][0]), future) and np.isfinite(traj).all()
+            assert np.allclose(np.array(modes["probs"]).sum(1), 1, atol=1e-5)
+        assert not np.array_equal(figure["modes"]["IR"]["traj"], figure["modes"]["IR+ft"]["traj"])  # two models
+    first, n = results["figures"][0], len(results["figures"][0]["future"])
+    whole = np.array(first["valid"])[:, -1]  # the first scene's agents with a last future step
+    truth = np.array(first["future"], dtype=float)[:, -1]
+    for label, key in (("IR", "IR"), ("IR+ft", "IR+ft/s0")):
+        ends = np.array(first["modes"][label]["traj"], dtype=float)[:, :, -1]
+        fde = np.linalg.norm(ends - truth[:, None], axis=-1).min(1)
+        assert np.allclose(fde[whole], columns[f"minFDE/{key}"][:n, -1][whole], atol=1e-4), label
+        fsn = np.array(figure["traj"], dtype=float)  # JSON: NaN after the chosen horizon
+        for agent, chosen in enumerate(figure["horizon"]):
+            assert np.isfinite(fsn[agent, :, :chosen]).all() and not np.isfinite(fsn[agent, :, chosen:]).any()
+        assert len(figure["label"]) == n and set(figure["label"]) <= set(results["meta"]["label_horizons"]) | {-1}
+    assert first["label"] == columns["label/frechet"][:n].tolist()
 
 
 def test_the_report_names_what_the_run_has_not_written(finished, tmp_path, capsys):
@@ -376,12 +408,28 @@ def test_the_report_names_what_the_run_has_not_written(finished, tmp_path, capsy
     assert "eval-nowhere does not exist" in capsys.readouterr().err
 
 
-def _rendered(path: Path) -> str:
-    """The DOM of ``path`` after its scripts ran, in headless Chromium."""
-    done = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", path.as_uri()],
-                          capture_output=True, text=True, timeout=120)
+def _rendered(path: Path) -> tuple[str, list[str]]:
+    """The DOM of ``path`` after its scripts ran in headless Chromium, and the console messages it logged."""
+    done = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--enable-logging=stderr", "--v=0",
+                           "--dump-dom", path.as_uri()], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
-    return done.stdout
+    return done.stdout, [line for line in done.stderr.splitlines() if ":CONSOLE" in line]
+
+
+def _lines_drawn(scene: dict) -> int:
+    """How many polylines the viewer draws for ``scene`` with every model shown: each lane, each agent's seen
+    history and future, and each mode of each model for the agents to predict, when it has 2 finite points."""
+    import math
+
+    def drawable(points):
+        return sum(p is not None and all(isinstance(v, float | int) and math.isfinite(v) for v in p) for p in points) >= 2
+
+    seen = lambda tracks, valid: [[p for p, v in zip(t, ok) if v] for t, ok in zip(tracks, valid)]  # noqa: E731
+    count = sum(map(drawable, scene["lanes"] or []))
+    count += sum(map(drawable, seen(scene["history"], scene["history_valid"]) + seen(scene["future"], scene["valid"])))
+    for modes in [scene["traj"]] + [m["traj"] for m in scene["modes"].values()]:
+        count += sum(drawable(mode) for agent, per_agent in enumerate(modes) if scene["focal"][agent] for mode in per_agent)
+    return count
 
 
 def test_the_report_renders_in_a_real_browser_and_a_broken_script_is_caught(finished, tmp_path):
@@ -392,14 +440,16 @@ def test_the_report_renders_in_a_real_browser_and_a_broken_script_is_caught(fini
         pytest.skip("Debian's chromium is not installed (.ci/run installs it where apt can)")
     run, _ = finished
     results = json.loads((run / "results.json").read_text())
-    dom = _rendered(run / "report.html")
+    dom, console = _rendered(run / "report.html")
+    assert console == []  # no error, no message
     assert f"scene 1 of {len(results['figures'])}" in dom  # the viewer's script ran
     drawn = re.search(r'id="scene-canvas"[^>]*data-drawn="(\d+)"', dom) or re.search(r'data-drawn="(\d+)"', dom)
-    assert drawn and int(drawn.group(1)) > 3  # lanes, tracks and modes drawn on the canvas
-    assert dom.count("<svg") >= 5 and dom.count("<table") == 5
+    assert drawn and int(drawn.group(1)) == _lines_drawn(results["figures"][0]) > 3  # lanes, tracks, 3 models' modes
+    assert dom.count('type="checkbox"') == 3 and dom.count("<svg") >= 6 and dom.count("<table") == 5
     broken = tmp_path / "broken.html"
     broken.write_text((run / "report.html").read_text().replace('id="scene-label"', 'id="scene-caption"'))
-    assert "scene 1 of" not in _rendered(broken)  # a renamed element: the script fails, and the check sees it
+    dom, console = _rendered(broken)
+    assert "scene 1 of" not in dom and any("Uncaught TypeError" in line for line in console)  # seen both ways
 
 
 def test_report_tables_mark_the_intervals_that_exclude_zero():

@@ -70,7 +70,8 @@ def evaluate(models: list[Evaluated], batches: Iterable[tuple[Any, list[int]]], 
         horizons: the evaluated horizons (steps), sorted.
         labels: ``{score: [per-sample [n_i] label tensors]}`` of this split, or None (not recorded).
         figure: ``figure(key, sample indices, target, prediction, chosen)``, called with each adaptive
-            prediction (the caller keeps the scene figures it wants).
+            prediction and with the prediction of each fixed model that predicts every horizon at once
+            (``chosen`` None); the caller keeps the scene figures it wants.
         joint: also keep the ``scene/...`` columns: one row per sample (a scene), the joint metrics of each
             fixed prediction over the sample's scored agents (``Target.eval_mask``), one mode for all.
         groups: [samples] int, each sample's bootstrap unit (samples that share data share one), kept as the
@@ -122,6 +123,8 @@ def evaluate(models: list[Evaluated], batches: Iterable[tuple[Any, list[int]]], 
             for key, values in scenes.items():
                 keep(f"scene/{key}/{model.key}", values)
             if adaptive is None:
+                if figure is not None and len(fixed) == 1:
+                    figure(model.key, index, target, fixed[0][0], None)
                 continue
             pred, chosen = adaptive
             errors = agent_errors(_padded(pred.traj, steps), gt, horizons, valid, pred.probs)

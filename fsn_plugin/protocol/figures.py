@@ -1,6 +1,6 @@
 """A scene's city frame recovered in its batch's prediction frame (for exported predictions and figures),
-and the scene figures of an evaluation: the first scene of each batch predicted by one model, its tracks,
-predictions and the lanes of its map in the prediction frame."""
+and the scene figures of an evaluation: the first scene of each batch, its tracks, the predictions of a
+few models and the lanes of its map in the prediction frame."""
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -12,19 +12,34 @@ from fsn_plugin.protocol.frames import RigidFrame, fit_frame, matched_by_distanc
 from fsn_plugin.protocol.samples import SampleSet
 
 
-def figure_collector(samples: SampleSet, key: str, figures: list, wanted: int) -> Callable:
-    """An ``evaluate`` collector that keeps the first scene of each batch predicted by ``key`` in
-    ``figures`` until ``wanted`` are kept."""
+def figure_collector(samples: SampleSet, models: dict[str, str], figures: list, wanted: int,
+                     labels: list[torch.Tensor] | None = None) -> Callable:
+    """An ``evaluate`` collector that keeps the first scene of each of the first ``wanted`` batches in
+    ``figures``, with the modes of each of ``models`` (``{label: evaluated row key}``): the adaptive one's
+    in ``traj``, ``probs`` and ``horizon`` (each agent's chosen horizon, steps; ``model`` its label), every
+    fixed one's under ``modes[label]`` as ``{"traj": [n, K, F, 2], "probs": [n, K]}``; ``label`` each
+    agent's label horizon (steps, -1: none) from ``labels`` (one [n_i] tensor per sample), if given."""
+    label_of = {key: label for label, key in models.items()}
+    by_batch: dict[int, dict] = {}
 
     def collect(model, index, target, pred, chosen):
-        if model != key or len(figures) >= wanted:
+        if model not in label_of or (index[0] not in by_batch and len(by_batch) >= wanted):
             return
         rows = torch.nonzero(target.scene == target.scene[0]).squeeze(1)
         pick = lambda t: None if t is None else t[rows].cpu().tolist()  # noqa: E731
-        figures.append({"history": pick(target.history), "history_valid": pick(target.history_valid),
-                        "future": pick(target.future), "valid": pick(target.valid), "traj": pick(pred.traj),
-                        "probs": pick(pred.probs), "horizon": pick(chosen), "focal": pick(target.eval_mask),
-                        "lanes": scene_lanes(samples.scenes[index[0]], target, rows)})
+        if index[0] not in by_batch:
+            by_batch[index[0]] = {"history": pick(target.history), "history_valid": pick(target.history_valid),
+                                  "future": pick(target.future), "valid": pick(target.valid),
+                                  "focal": pick(target.eval_mask), "modes": {},
+                                  "lanes": scene_lanes(samples.scenes[index[0]], target, rows)}
+            if labels is not None:
+                by_batch[index[0]]["label"] = labels[index[0]].tolist()
+            figures.append(by_batch[index[0]])
+        if chosen is None:
+            by_batch[index[0]]["modes"][label_of[model]] = {"traj": pick(pred.traj), "probs": pick(pred.probs)}
+        else:
+            by_batch[index[0]].update(model=label_of[model], traj=pick(pred.traj), probs=pick(pred.probs),
+                                      horizon=pick(chosen))
     return collect
 
 

@@ -1,4 +1,5 @@
-"""How numbers are written in the results tables: one leaf module the reports and plots share."""
+"""How numbers are written in the results tables, and what of ``results.json`` they read: one leaf module the
+reports and plots share."""
 from __future__ import annotations
 
 import re
@@ -32,3 +33,12 @@ def interval(interval: dict, unit: str = "agents") -> str:
 def file_stem(strategy: str) -> str:
     """A strategy name as part of a file name ('+' kept, anything but letters, digits, '+', '.', '-' -> '_')."""
     return re.sub(r"[^A-Za-z0-9+.\-]", "_", strategy)
+
+
+def apm_confusion(results: dict) -> tuple[list[int], list[list[int]], float, float] | None:
+    """Table 1's FSN's APM on the agents to predict: (horizons, counts[label][chosen], accuracy, chance of the
+    majority label), or None where the evaluation kept no confusion matrix."""
+    apm = results["summary"]["table2"][results["meta"]["main"]]["adaptive"].get("apm")
+    if not apm or not apm["confusion"]["horizons"]:
+        return None
+    return apm["confusion"]["horizons"], apm["confusion"]["counts"], apm["focal"]["accuracy"][0], apm["focal"]["chance"]

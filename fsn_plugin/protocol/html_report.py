@@ -23,6 +23,7 @@ import yaml
 
 from fsn_plugin.io import atomic_write_text
 from fsn_plugin.protocol import paper
+from fsn_plugin.protocol.formatting import apm_confusion
 from fsn_plugin.protocol.report import (gate_markdown, intervals, label_histograms, labels_markdown, load_results,
                                         table1, table2)
 
@@ -35,6 +36,13 @@ canvas{border:1px solid #ccc;background:#fcfcfc}code{background:#f3f3f3;padding:
 
 VIEWER = """(function(){const scenes=JSON.parse(document.getElementById('scene-data').textContent);
 const canvas=document.getElementById('scene-canvas'),ctx=canvas.getContext('2d'),label=document.getElementById('scene-label');
+const palette=['#dd6b20','#805ad5','#319795','#d53f8c'],names=[],box=document.getElementById('scene-models');
+scenes.forEach(s=>{(s.traj?[s.model||'FSN']:[]).concat(Object.keys(s.modes||{})).forEach(n=>{
+if(!names.includes(n))names.push(n);});});
+const colour=n=>palette[names.indexOf(n)%palette.length];
+names.forEach(n=>{const l=document.createElement('label'),c=document.createElement('input');c.type='checkbox';
+c.checked=true;c.dataset.model=n;c.onchange=()=>draw();l.style.color=colour(n);l.append(c,' '+n+' ');box.append(l);});
+const shown=n=>{const c=box.querySelector('input[data-model="'+n+'"]');return !c||c.checked;};
 let k=0;function draw(){const s=scenes[k];ctx.clearRect(0,0,canvas.width,canvas.height);let drawn=0;
 const ok=p=>p&&typeof p[0]==='number'&&typeof p[1]==='number';
 const seen=(tracks,valid)=>tracks.map((t,a)=>t.filter((p,i)=>valid[a][i]));
@@ -50,10 +58,13 @@ i?ctx.lineTo(t[0],t[1]):ctx.moveTo(t[0],t[1]);});ctx.stroke();ctx.globalAlpha=1;
 s.lanes.forEach(l=>line(l,'#bbb',1,1));
 seen(s.history,s.history_valid).forEach((h,a)=>line(h,'#2b6cb0',s.focal[a]?2.5:1,1));
 seen(s.future,s.valid).forEach((f,a)=>line(f,'#2f855a',s.focal[a]?2.5:1,1));
-s.traj.forEach((modes,a)=>{if(!s.focal[a])return;modes.forEach((m,j)=>line(m,'#dd6b20',1.5,
-Math.max(0.25,Math.min(1,(s.probs&&s.probs[a]?s.probs[a][j]:1)*2))));});
-canvas.dataset.drawn=drawn;const chosen=s.horizon.filter((h,a)=>s.focal[a]);label.textContent='scene '+(k+1)+' of '+scenes.length+
-' | chosen horizon of the agents to predict: '+chosen.join(', ')+' steps (keys: left / right)';}
+const sets=Object.assign({},s.modes||{});if(s.traj)sets[s.model||'FSN']={traj:s.traj,probs:s.probs};
+Object.keys(sets).forEach(name=>{if(!shown(name))return;const m=sets[name];m.traj.forEach((modes,a)=>{
+if(!s.focal[a])return;modes.forEach((t,j)=>line(t,colour(name),1.5,
+Math.max(0.25,Math.min(1,(m.probs&&m.probs[a]?m.probs[a][j]:1)*2))));});});
+canvas.dataset.drawn=drawn;const chosen=(s.horizon||[]).filter((h,a)=>s.focal[a]);label.textContent='scene '+(k+1)+' of '+scenes.length+
+' | chosen horizon of the agents to predict: '+chosen.join(', ')+' steps'+(s.label?', label: '+
+s.label.filter((h,a)=>s.focal[a]).map(h=>h<0?'none':h).join(', ')+' steps':'')+' (keys: left / right)';}
 document.addEventListener('keydown',e=>{if(e.key==='ArrowRight'){k=(k+1)%scenes.length;draw();}
 if(e.key==='ArrowLeft'){k=(k+scenes.length-1)%scenes.length;draw();}});
 document.getElementById('scene-next').onclick=()=>{k=(k+1)%scenes.length;draw();};
@@ -151,20 +162,21 @@ def svg_bars(counts: dict[str, int], title: str, width: int = 360, height: int =
 
 
 def svg_heatmap(title: str, rows: list[int], columns: list[int], values: dict, diverging: bool = False,
-                marked: set | None = None, cell: int = 34) -> str:
-    """A table of colours, ``values[(row, column)]`` (None: grey): rows the observation lengths, columns the
-    horizons (steps); sequential blues, or ``diverging`` blue (below 0) to red; ``marked`` cells outlined."""
+                marked: set | None = None, cell: int = 34, row_prefix: str = "L", digits: int = 2) -> str:
+    """A table of colours, ``values[(row, column)]`` (None: grey): rows (named ``row_prefix`` + row; the
+    observation lengths by default), columns the horizons (steps); sequential blues, or ``diverging`` blue
+    (below 0) to red; ``marked`` cells outlined; each value written with ``digits`` decimals."""
     numbers = [v for v in values.values() if v is not None]
     low, high = (min(numbers), max(numbers)) if numbers else (0.0, 1.0)
     bound = max(abs(low), abs(high)) or 1.0
     left, top = 40, 34
-    width, height = left + cell * len(columns) + 8, top + cell * len(rows) + 8
+    width, height = max(left + cell * len(columns) + 8, 7 * len(title)), top + cell * len(rows) + 8
     parts = [f'<svg width="{width}" height="{height}" role="img"><title>{html.escape(title)}</title>',
              f'<text x="2" y="12" font-size="12">{html.escape(title)}</text>']
     for j, column in enumerate(columns):
         parts.append(f'<text x="{left + j * cell + 4}" y="{top - 6}" font-size="9">{column}</text>')
     for i, row in enumerate(rows):
-        parts.append(f'<text x="2" y="{top + i * cell + cell / 2 + 3:.0f}" font-size="9">L{row}</text>')
+        parts.append(f'<text x="2" y="{top + i * cell + cell / 2 + 3:.0f}" font-size="9">{row_prefix}{row}</text>')
         for j, column in enumerate(columns):
             value = values.get((row, column))
             if value is None:
@@ -181,7 +193,7 @@ def svg_heatmap(title: str, rows: list[int], columns: list[int], values: dict, d
                          f'fill="{color}"{outline}/>')
             if value is not None:
                 parts.append(f'<text x="{left + j * cell + 2}" y="{top + i * cell + cell / 2 + 3:.0f}" '
-                             f'font-size="8">{value:.2f}</text>')
+                             f'font-size="8">{value:.{digits}f}</text>')
     return "".join(parts) + "</svg>"
 
 
@@ -248,7 +260,18 @@ def _stages(manifest: dict, run_dir: Path) -> str:
 
 def _labels(results: dict) -> str:
     charts = "".join(svg_bars(histogram, title) for title, histogram in label_histograms(results))
-    return f'<div class="curves">{charts}</div>' + markdown_html(labels_markdown(results))
+    return f'<div class="curves">{charts}{_confusion(results)}</div>' + markdown_html(labels_markdown(results))
+
+
+def _confusion(results: dict) -> str:
+    """Table 1's FSN: its APM's horizons (columns) against the labels (rows) of the agents to predict, counts."""
+    found = apm_confusion(results)
+    if found is None:
+        return ""
+    horizons, counts, accuracy, chance = found
+    values = {(label, chosen): counts[i][j] for i, label in enumerate(horizons) for j, chosen in enumerate(horizons)}
+    return svg_heatmap(f"APM horizon (columns) vs label (rows): accuracy {accuracy:.2f}, chance {chance:.2f}",
+                       horizons, horizons, values, row_prefix="", digits=0)
 
 
 def _finite(value):
@@ -267,9 +290,10 @@ def _scenes(figures: list) -> str:
         return '<p class="missing">no figure scenes: the evaluation kept none (output.plots off)</p>'
     data = json.dumps(_finite(figures), separators=(",", ":")).replace("</", "<\\/")
     return ('<p id="scene-label"></p><p><button id="scene-prev">previous</button> <button id="scene-next">next'
-            '</button></p><canvas id="scene-canvas" width="640" height="480"></canvas>'
-            '<p>Lanes grey, history blue, ground truth green, the figure model\'s modes orange (opacity: '
-            'probability); agents to predict drawn thick.</p>'
+            '</button> modes of: <span id="scene-models"></span></p>'
+            '<canvas id="scene-canvas" width="640" height="480"></canvas>'
+            '<p>Lanes grey, history blue, ground truth green, each model\'s K modes in its colour (opacity: '
+            'probability; FSN\'s end at the chosen horizon); agents to predict drawn thick.</p>'
             f'<script type="application/json" id="scene-data">{data}</script><script>{VIEWER}</script>')
 
 
@@ -283,7 +307,8 @@ def render(run_dir: Path, out_dir: Path | None = None) -> str:
     body = [f"<h1>FSN run report: {html.escape(title)}</h1>",
             f"<p>adapter <code>{html.escape(str(manifest['config'].get('adapter')))}</code>, data "
             f"<code>{html.escape(str(manifest['config']['data'].get('format')))}</code>, config hash "
-            f"<code>{manifest.get('config_hash')}</code>, created {manifest.get('created')}; {html.escape(versions)}</p>"]
+            f"<code>{manifest.get('config_hash')}</code>, created {manifest.get('created')} on "
+            f"{html.escape(manifest.get('machine', 'a machine not recorded'))}; {html.escape(versions)}</p>"]
     if missing:
         body.append(f'<p class="missing">stage{"s" if len(missing) > 1 else ""} not done yet: '
                     f'{html.escape(", ".join(missing))}</p>')
@@ -302,7 +327,8 @@ def render(run_dir: Path, out_dir: Path | None = None) -> str:
                  'and metric</p>', markdown_html(gate_markdown(results["gate"])),
                  "<h2>Table 2</h2>", markdown_html(table2(results)[0]), "<h2>Labels</h2>", _labels(results),
                  "<h2>Scenes</h2>", _scenes(results.get("figures") or [])]
-    body += ["<h2>Config</h2>", f"<pre>{html.escape(yaml.safe_dump(manifest['config'], sort_keys=False))}</pre>"]
+    body += ["<h2>Config</h2>", "<details><summary>the run's config, every key (click to open)</summary>"
+             f"<pre>{html.escape(yaml.safe_dump(manifest['config'], sort_keys=False))}</pre></details>"]
     return (f"<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
             f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>")
 

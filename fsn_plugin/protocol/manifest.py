@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import re
 import time
@@ -38,6 +39,14 @@ def code_fingerprint(packages: list[str]) -> str:
         for path in sorted(root.rglob("*.py")):
             digest.update(f"{name}/{path.relative_to(root).as_posix()}\0".encode() + path.read_bytes() + b"\0")
     return digest.hexdigest()[:16]
+
+
+def machine() -> str:
+    """The machine a run started on, in words: OS, CPU architecture and cores, the GPU if one is visible."""
+    import torch
+
+    gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ", no GPU"
+    return f"{platform.platform(terse=True)}, {platform.machine()} with {os.cpu_count()} cores{gpu}"
 
 
 def package_versions() -> dict[str, str]:
@@ -103,7 +112,8 @@ class Manifest:
             self.data.update(config=config, config_hash=digest, seed=config["seed"])
         else:
             self.data = {"config": config, "config_hash": digest, "seed": config["seed"],
-                         "versions": package_versions(), "created": time.strftime("%Y-%m-%d %H:%M:%S"),
+                         "versions": package_versions(), "machine": machine(),
+                         "created": time.strftime("%Y-%m-%d %H:%M:%S"),
                          "stages": {}}
         self.save()
 

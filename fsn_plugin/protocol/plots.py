@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fsn_plugin.io import atomic_write_bytes  # noqa: E402
-from fsn_plugin.protocol.formatting import file_stem  # noqa: E402
+from fsn_plugin.protocol.formatting import apm_confusion, file_stem  # noqa: E402
 
 STYLES = {"IT": "o-", "IR": "s-", "IR+ft": "d--", "FSN": "^-"}
 
@@ -44,11 +44,11 @@ def fde_vs_horizon(results: dict, path: Path) -> None:
 
 def confusion(results: dict, path: Path) -> None:
     """The main variant's APM horizons against the labels of the focal agents (all seeds)."""
-    adaptive = results["summary"]["table2"][results["meta"]["main"]]["adaptive"]
-    apm = adaptive.get("apm")
-    if not apm or not apm["confusion"]["horizons"]:
+    found = apm_confusion(results)
+    if found is None:
         return
-    horizons, counts = apm["confusion"]["horizons"], np.array(apm["confusion"]["counts"])
+    horizons, counts, accuracy, chance = found
+    counts = np.array(counts)
     figure, axis = plt.subplots(figsize=(4.8, 4.2))
     axis.imshow(counts, cmap="Blues")
     for (i, j), n in np.ndenumerate(counts):
@@ -57,9 +57,8 @@ def confusion(results: dict, path: Path) -> None:
     ticks = range(len(horizons))
     axis.set_xticks(ticks, [str(h) for h in horizons])
     axis.set_yticks(ticks, [str(h) for h in horizons])
-    accuracy, chance = apm["focal"]["accuracy"], apm["focal"]["chance"]
     axis.set(xlabel="APM horizon (steps)", ylabel="label horizon (steps)",
-             title=f"APM vs labels, focal agents\naccuracy {accuracy[0]:.2f}, chance (majority) {chance:.2f}")
+             title=f"APM vs labels, focal agents\naccuracy {accuracy:.2f}, chance (majority) {chance:.2f}")
     _save(figure, path)
 
 

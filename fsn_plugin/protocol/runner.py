@@ -309,7 +309,8 @@ class Protocol:
     def _evaluate_into(self, models: dict, samples: SampleSet, labels: dict[str, Labels], out_dir: Path) -> None:
         """Evaluate every model on ``samples``: ``per_agent.npz`` and the scene figures (``figures.json``)."""
         figures: list = []
-        collect = figure_collector(samples, self.paper.figure_model(models), figures, self.cfg["output"]["scene_figures"])
+        collect = figure_collector(samples, self.paper.figure_models(models), figures, self.cfg["output"]["scene_figures"],
+                                   self.paper.figure_labels(labels))
         columns = evaluate(self.paper.rows(models), self.eval_batches(samples, shard=True), self.paper.targets(models),
                            self.paper.horizons, {s: labels[s] for s in label_scores(self.cfg)}, collect,
                            joint=eval_metrics(self.cfg) == "joint", groups=sample_groups(samples.scenes))

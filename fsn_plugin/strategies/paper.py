@@ -132,9 +132,15 @@ class PaperProtocol:
         return {f"FSN/{variant}/s{seed}": (fsn, entry["apm"][seed])
                 for variant, entry in models["variants"].items() for seed, fsn in entry["fsn"].items()}
 
-    def figure_model(self, models: dict) -> str:
-        """The row the scene figures draw: Table 1's FSN under its first seed."""
-        return f"FSN/{self.main}/s{min(models['variants'][self.main]['fsn'])}"
+    def figure_models(self, models: dict) -> dict[str, str]:
+        """The rows the scene figures draw, by label: IR, IR+ft and Table 1's FSN, each under its first seed."""
+        base = f"IR/s{min(models['bases'])}" if self.cfg.get("base_seeds") else "IR"
+        return {"IR": base, "IR+ft": f"IR+ft/s{min(models['irft'])}",
+                "FSN": f"FSN/{self.main}/s{min(models['variants'][self.main]['fsn'])}"}
+
+    def figure_labels(self, labels: dict[str, Labels]) -> Labels | None:
+        """The labels the scene figures show: Table 1's score's (None where the split has none)."""
+        return labels.get(self.cfg["labels"]["score"])
 
     def rows(self, models: dict) -> list[Evaluated]:
         """Every Table 1 and Table 2 model as :class:`Evaluated` (IT, IR, CV, IR+ft and FSN per seed)."""
