@@ -274,21 +274,22 @@ def _confusion(results: dict) -> str:
                        horizons, horizons, values, row_prefix="", digits=0)
 
 
-def _finite(value):
-    """``value`` with every non-finite float as None (JSON.parse accepts no NaN)."""
+def _compact(value):
+    """``value`` for the page: every float to the millimetre (positions in m, probabilities to 1e-3), every
+    non-finite one as None (JSON.parse accepts no NaN)."""
     if isinstance(value, float):
-        return value if value == value and abs(value) != float("inf") else None
+        return round(value, 3) if value == value and abs(value) != float("inf") else None
     if isinstance(value, list):
-        return [_finite(v) for v in value]
+        return [_compact(v) for v in value]
     if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
+        return {k: _compact(v) for k, v in value.items()}
     return value
 
 
 def _scenes(figures: list) -> str:
     if not figures:
         return '<p class="missing">no figure scenes: the evaluation kept none (output.plots off)</p>'
-    data = json.dumps(_finite(figures), separators=(",", ":")).replace("</", "<\\/")
+    data = json.dumps(_compact(figures), separators=(",", ":")).replace("</", "<\\/")
     return ('<p id="scene-label"></p><p><button id="scene-prev">previous</button> <button id="scene-next">next'
             '</button> modes of: <span id="scene-models"></span></p>'
             '<canvas id="scene-canvas" width="640" height="480"></canvas>'
@@ -325,8 +326,8 @@ def render(run_dir: Path, out_dir: Path | None = None) -> str:
                  "<h3>The paper's numbers (quoted, not measured)</h3>",
                  markdown_html(quoted) if quoted else '<p class="missing">the paper reports none for this backbone '
                  'and metric</p>', markdown_html(gate_markdown(results["gate"])),
-                 "<h2>Table 2</h2>", markdown_html(table2(results)[0]), "<h2>Labels</h2>", _labels(results),
-                 "<h2>Scenes</h2>", _scenes(results.get("figures") or [])]
+                 "<h2>Table 2</h2>", markdown_html(table2(results)[0]), "<h2 id=\"labels\">Labels</h2>", _labels(results),
+                 "<h2 id=\"scenes\">Scenes</h2>", _scenes(results.get("figures") or [])]
     body += ["<h2>Config</h2>", "<details><summary>the run's config, every key (click to open)</summary>"
              f"<pre>{html.escape(yaml.safe_dump(manifest['config'], sort_keys=False))}</pre></details>"]
     return (f"<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
