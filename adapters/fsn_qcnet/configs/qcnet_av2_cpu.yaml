@@ -1,5 +1,7 @@
-# QCNet on generated Argoverse 2 scenarios (fsn generate --format argoverse2), sized for the project's 2-core
-# CPU machine (run it with OMP_NUM_THREADS=1 on a busy machine); the 4 real scenarios of the shared sample are
+# QCNet on generated Argoverse 2 scenarios, sized for the project's 2-core CPU machine:
+# `fsn generate runs/av2-data --format argoverse2 --train 800 --val 100 --seed 0` (3.5 min, 276 MB; FSN_AV2_DATA
+# moves them), then `OMP_NUM_THREADS=1 fsn run adapters/fsn_qcnet/configs/qcnet_av2_cpu.yaml` (hours: about
+# 0.36 s of training per scene and epoch, FSN's steps 2.9x that); the 4 real scenarios of the shared sample are
 # scored afterwards with fsn eval RUN --data ../shared/data/argoverse2/val --format argoverse2 (too few to train
 # on). Every training stops by the convergence rule (docs/protocol.md, "When a stage stops") on the dev split
 # (10 % of the train scenarios, held out); the tables read the val split. Against the authors' settings
