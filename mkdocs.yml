@@ -37,4 +37,5 @@ nav:
       - HiVT, INTERACTION: results/hivt_interaction_cpu.md
       - HPNet, Argoverse 1: results/hpnet_av1_cpu.md
       - HPNet, INTERACTION: results/hpnet_interaction_cpu.md
+      - HPNet, INTERACTION, refined: results/hpnet_interaction_refine_cpu.md
       - HiVT, strategies: results/hivt_av1_compare_cpu.md
