@@ -144,3 +144,29 @@ def test_the_report_warns_where_the_base_model_is_not_better_than_constant_veloc
            "7.200 m)" in warning
     assert "30 steps" in base_model_check(results((0.4, 7.2), (0.8, 7.2))) and "5 steps" not in \
         base_model_check(results((0.4, 7.2), (0.8, 7.2)))  # a tie is not better
+
+
+def test_the_quoted_paper_numbers_are_the_papers_table_1_on_both_datasets():
+    """Every quoted Table 1 cell against the paper's own LaTeX rows (its bold and its notes stripped)."""
+    import re
+
+    from conftest import shared_data
+    from fsn_plugin.protocol import paper
+
+    source = shared_data().parent / "paper" / "000_191cab03d5478f19.txt"
+    if not source.is_file():
+        pytest.skip(f"the paper's text is not at {source}")
+    found, dataset = {}, None
+    for line in source.read_text().splitlines():
+        if "multirow{" in line and ("Argoverse 1" in line or "INTERACTION" in line):
+            dataset = "interaction" if "INTERACTION" in line else "argoverse1"
+        row = re.search(r"(HiVT|HPNet)-(IT|IR|FSN)[^&]*&(.*)\\\\", line)
+        if dataset and row:
+            cells = [tuple(float(v) for v in re.findall(r"\d+\.\d+", cell)) for cell in row.group(3).split("&")]
+            found[(dataset, row.group(1).lower(), row.group(2))] = tuple(cells)
+    quoted = {("argoverse1", b, name.split(" ")[0]): cells for b, rows in paper.TABLE1.items() for name, cells in rows.items()}
+    quoted |= {("interaction", b, name): cells for b, rows in paper.TABLE1_INTERACTION.items() for name, cells in rows.items()}
+    assert len(quoted) == 12 and quoted == {key: found[key] for key in quoted}
+    page = paper.markdown("hpnet", joint=True)
+    assert "INTERACTION validation set" in page and "| FSN | 0.0064/0.0066 |" in page and "Table 2" not in page
+    assert paper.markdown("hivt").count("\n| ") == (1 + 3) + (1 + 4)  # header and rows, Table 1 and 2 and paper.markdown("example", joint=True) == ""

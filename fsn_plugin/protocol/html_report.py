@@ -321,7 +321,7 @@ def render(run_dir: Path, out_dir: Path | None = None) -> str:
         body.append('<p class="missing">no results: stage eval has not run (fsn run finishes it)</p>')
     else:
         results = load_results(results_path)
-        quoted = paper.markdown(results["meta"]["adapter"]) if results["meta"].get("metrics") != "joint" else ""
+        quoted = paper.markdown(results["meta"]["adapter"], results["meta"].get("metrics") == "joint")
         body += ["<h2>Table 1</h2>", markdown_html(table1(results)[0]), markdown_html(intervals(results)[0]),
                  "<h3>The paper's numbers (quoted, not measured)</h3>",
                  markdown_html(quoted) if quoted else '<p class="missing">the paper reports none for this backbone '

@@ -1,8 +1,9 @@
-"""The paper's own Argoverse 1 numbers, quoted to print beside a run's (never used as measurements).
+"""The paper's own numbers, quoted to print beside a run's (never used as measurements).
 
-Source: /work/shared/paper/000_191cab03d5478f19.txt, Table 1 (FDE/ADE/MR at 5..30 steps, Argoverse 1
-validation) and Table 2 (HiVT ablation at 30 steps). Entries the authors marked "need real data" or "need
-to reconsider" (HPNet IT and FSN) are quoted with that note.
+Source: /work/shared/paper/000_191cab03d5478f19.txt, Table 1 (Argoverse 1 validation: FDE/ADE/MR at 5..30
+steps; INTERACTION: the two joint cells it prints, FDE/ADE in its header's order) and Table 2 (HiVT ablation
+at 30 steps). Entries the authors marked "need real data" or "need to reconsider" (HPNet IT and FSN on
+Argoverse 1) are quoted with that note.
 """
 from __future__ import annotations
 
@@ -29,23 +30,48 @@ TABLE1 = {  # backbone -> row -> FDE/ADE/MR per horizon, in HORIZONS order
     },
 }
 
+TABLE1_INTERACTION = {  # backbone -> row -> the paper's two joint cells (FDE/ADE) per horizon, HORIZONS order
+    "hivt": {
+        "IT": ((0.0067, 0.0069), (0.0197, 0.0153), (0.0587, 0.0245), (0.1577, 0.0578), (0.3058, 0.1104),
+               (0.5963, 0.2034)),
+        "IR": ((0.0140, 0.0087), (0.0368, 0.0179), (0.0930, 0.0347), (0.1980, 0.0644), (0.3577, 0.1096),
+               (0.5954, 0.2057)),
+        "FSN": ((0.0067, 0.0066), (0.0172, 0.0139), (0.0496, 0.0186), (0.1496, 0.0584), (0.2874, 0.1058),
+                (0.5829, 0.1927)),
+    },
+    "hpnet": {
+        "IT": ((0.0068, 0.0069), (0.0205, 0.0146), (0.0634, 0.0280), (0.1501, 0.0549), (0.3008, 0.1053),
+               (0.5721, 0.1761)),
+        "IR": ((0.0148, 0.0092), (0.0388, 0.0188), (0.0962, 0.0364), (0.2029, 0.0670), (0.3625, 0.1133),
+               (0.5754, 0.1765)),
+        "FSN": ((0.0064, 0.0066), (0.0194, 0.0122), (0.0542, 0.0201), (0.1378, 0.0468), (0.2976, 0.0936),
+                (0.5645, 0.1647)),
+    },
+}
+
 TABLE2 = {  # backbone -> (score, KL) -> FDE/ADE/MR at 30 steps; the paper gives KL on/off for Fréchet only
     "hivt": {("fde", None): (0.9705, 0.6602, 0.0922), ("ade", None): (0.9727, 0.6594, 0.0923),
              ("frechet", False): (0.9683, 0.6647, 0.0921), ("frechet", True): (0.9602, 0.6571, 0.0904)},
 }
 
 
-def markdown(backbone: str) -> str:
-    """The paper's Table 1 (and Table 2) rows for ``backbone`` as Markdown; '' if the paper has none."""
-    rows = TABLE1.get(backbone)
+def markdown(backbone: str, joint: bool = False) -> str:
+    """The paper's Table 1 (and Table 2) rows for ``backbone`` as Markdown, on Argoverse 1 or, ``joint``, on
+    INTERACTION; '' if the paper has none."""
+    rows = (TABLE1_INTERACTION if joint else TABLE1).get(backbone)
     if rows is None:
         return ""
-    lines = [f"The paper's numbers for {backbone} on the full Argoverse 1 validation split (quoted from its "
-             "Table 1, not measured here; cells FDE/ADE/MR in m):", "",
+    where = ("INTERACTION validation set (quoted from its Table 1, not measured here; its two joint cells per "
+             "horizon, FDE/ADE in its header's order and in its own units: not comparable with metres measured "
+             "on other data)") if joint else \
+        "full Argoverse 1 validation split (quoted from its Table 1, not measured here; cells FDE/ADE/MR in m)"
+    lines = [f"The paper's numbers for {backbone} on the {where}:", "",
              "| Method (paper) | " + " | ".join(f"{h} steps" for h in HORIZONS) + " |",
              "|---" * (len(HORIZONS) + 1) + "|"]
     for name, cells in rows.items():
         lines.append(f"| {name} | " + " | ".join("/".join(f"{v:.4f}" for v in cell) for cell in cells) + " |")
+    if joint:
+        return "\n".join(lines)
     ablation = TABLE2.get(backbone)
     if ablation:
         lines += ["", "The paper's Table 2 (30 steps; KL on/off reported for the Fréchet score only):", "",
