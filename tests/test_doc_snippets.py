@@ -17,7 +17,7 @@ import pytest
 import torch
 from torch_geometric.data import Batch
 
-from conftest import read_av1
+from conftest import read_av1, shared_data
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,12 +40,21 @@ SKIP = re.compile(r"<!-- not run by the suite: (.+?) -->")
 def shell_blocks(path: Path) -> list[tuple[int, str, str | None]]:
     """(first line, commands, the reason it is not run or None) of each fenced shell block of ``path``."""
     text, blocks = path.read_text(), []
-    for match in re.finditer(r"^[ \t]*```(?:bash|sh|shell|console)\n(.*?)^[ \t]*```", text, flags=re.S | re.M):
+    for match in re.finditer(r"^[ \t]*```(?:bash|sh|shell|console)\b[^\n]*\n(.*?)^[ \t]*```", text, flags=re.S | re.M):
         before = text[:match.start()].rstrip("\n").rsplit("\n", 1)[-1]
         skip = SKIP.fullmatch(before.strip())
         blocks.append((text[:match.start()].count("\n") + 2, textwrap.dedent(match.group(1)),
                        skip.group(1) if skip else None))
     return blocks
+
+
+def untagged_commands(path: Path) -> list[int]:
+    """The first lines of ``path``'s fences without a language whose first line is a command (these would
+    escape :func:`shell_blocks`)."""
+    text = path.read_text()
+    return [text[:match.start()].count("\n") + 2
+            for match in re.finditer(r"^[ \t]*```[ \t]*\n[ \t]*(\S+)", text, flags=re.M)
+            if re.fullmatch(r"fsn|python3?|make|pip|bash|chromium|srun|\w+=\S*", match.group(1))]
 
 
 def run_shell_blocks(path: Path, workspace: Path) -> int:
@@ -56,9 +65,9 @@ def run_shell_blocks(path: Path, workspace: Path) -> int:
     for name in ("adapters", "tools"):
         if not (workspace / name).exists():
             (workspace / name).symlink_to(ROOT / name)
-    shared = ROOT.parent / "shared"
+    shared = shared_data().parent  # ../shared or where $FSN_SHARED_DATA points
     if shared.is_dir() and not (workspace.parent / "shared").exists():
-        (workspace.parent / "shared").symlink_to(shared)
+        (workspace.parent / "shared").symlink_to(shared.resolve())
     env = {key: value for key, value in os.environ.items() if not key.startswith("FSN_")}
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
     ran = 0
@@ -119,9 +128,12 @@ def test_a_block_that_no_longer_runs_is_named_by_its_line(tmp_path):
 
 def test_every_shell_block_of_every_page_runs_or_says_why_not(tmp_path):
     pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
-    ran = {page.name: run_shell_blocks(page, tmp_path / page.stem / "checkout") for page in pages}
-    assert ran["README.md"] == 1 and ran["adapter_tutorial.md"] == 1  # the toy workflow; fsn plugins
-    assert (tmp_path / "README" / "checkout" / "runs" / "try" / "eval-again" / "report.html").is_file()
+    assert {str(page.relative_to(ROOT)): untagged_commands(page) for page in pages} == {
+        str(page.relative_to(ROOT)): [] for page in pages}  # every command block says it is one
+    ran = {str(page.relative_to(ROOT)): run_shell_blocks(page, tmp_path / str(page.relative_to(ROOT)) / "checkout")
+           for page in pages}
+    assert ran["README.md"] == 1 and ran["docs/adapter_tutorial.md"] == 1  # the toy workflow; fsn plugins
+    assert (tmp_path / "README.md" / "checkout" / "runs" / "try" / "eval-again" / "report.html").is_file()
     skipped = [(page, line, reason) for page in pages for line, _, reason in shell_blocks(page) if reason is not None]
     assert len(skipped) >= 10 and all(len(reason) > 10 for _, _, reason in skipped)
 
@@ -133,6 +145,8 @@ def test_a_shell_block_that_no_longer_runs_is_named_by_its_line_and_a_marked_one
     with pytest.raises(AssertionError, match=r"page.md, the shell block at line 9: .*no-such-file.*No such file"):
         run_shell_blocks(page, tmp_path / "checkout")
     assert [reason for _, _, reason in shell_blocks(page)] == ["a GPU", None]
+    page.write_text("```\nfsn run x.yaml\n```\n\n```\nfsn_plugin/   the toolkit\n```\n")
+    assert untagged_commands(page) == [2]  # a command in an untagged fence is found; a file tree is not
 
 
 def test_the_site_builds_strictly_and_renders_in_a_browser(tmp_path):

@@ -374,6 +374,10 @@ def test_the_scene_figures_hold_the_modes_of_ir_ir_ft_and_fsn_and_the_labels(fin
             assert traj.shape[:3] == (n, len(figure["probs"][0]), future) and np.isfinite(traj).all()
             assert np.allclose(np.array(modes["probs"]).sum(1), 1, atol=1e-5)
         assert not np.array_equal(figure["modes"]["IR"]["traj"], figure["modes"]["IR+ft"]["traj"])  # two models
+        fsn = np.array(figure["traj"], dtype=float)  # JSON: NaN after the chosen horizon
+        for agent, chosen in enumerate(figure["horizon"]):
+            assert np.isfinite(fsn[agent, :, :chosen]).all() and not np.isfinite(fsn[agent, :, chosen:]).any()
+        assert len(figure["label"]) == n and set(figure["label"]) <= set(results["meta"]["label_horizons"]) | {-1}
     first, n = results["figures"][0], len(results["figures"][0]["future"])
     whole = np.array(first["valid"])[:, -1]  # the first scene's agents with a last future step
     truth = np.array(first["future"], dtype=float)[:, -1]
@@ -381,10 +385,6 @@ def test_the_scene_figures_hold_the_modes_of_ir_ir_ft_and_fsn_and_the_labels(fin
         ends = np.array(first["modes"][label]["traj"], dtype=float)[:, :, -1]
         fde = np.linalg.norm(ends - truth[:, None], axis=-1).min(1)
         assert np.allclose(fde[whole], columns[f"minFDE/{key}"][:n, -1][whole], atol=1e-4), label
-        fsn = np.array(figure["traj"], dtype=float)  # JSON: NaN after the chosen horizon
-        for agent, chosen in enumerate(figure["horizon"]):
-            assert np.isfinite(fsn[agent, :, :chosen]).all() and not np.isfinite(fsn[agent, :, chosen:]).any()
-        assert len(figure["label"]) == n and set(figure["label"]) <= set(results["meta"]["label_horizons"]) | {-1}
     assert first["label"] == columns["label/frechet"][:n].tolist()
 
 
@@ -446,6 +446,11 @@ def test_the_report_renders_in_a_real_browser_and_a_broken_script_is_caught(fini
     drawn = re.search(r'id="scene-canvas"[^>]*data-drawn="(\d+)"', dom) or re.search(r'data-drawn="(\d+)"', dom)
     assert drawn and int(drawn.group(1)) == _lines_drawn(results["figures"][0]) > 3  # lanes, tracks, 3 models' modes
     assert dom.count('type="checkbox"') == 3 and dom.count("<svg") >= 6 and dom.count("<table") == 5
+    sparse = tmp_path / "sparse.html"  # a scene whose map frame was not recovered, without history
+    sparse.write_text(re.sub(r'"lanes":\[.*?\]\]\]', '"lanes":null', (run / "report.html").read_text(), count=1)
+                      .replace('"history":[', '"history":null,"unused":[', 1))
+    dom, console = _rendered(sparse)
+    assert '"lanes":null' in sparse.read_text() and f"scene 1 of {len(results['figures'])}" in dom and console == []
     broken = tmp_path / "broken.html"
     broken.write_text((run / "report.html").read_text().replace('id="scene-label"', 'id="scene-caption"'))
     dom, console = _rendered(broken)

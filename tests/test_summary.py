@@ -167,6 +167,9 @@ def test_the_quoted_paper_numbers_are_the_papers_table_1_on_both_datasets():
     quoted = {("argoverse1", b, name.split(" ")[0]): cells for b, rows in paper.TABLE1.items() for name, cells in rows.items()}
     quoted |= {("interaction", b, name): cells for b, rows in paper.TABLE1_INTERACTION.items() for name, cells in rows.items()}
     assert len(quoted) == 12 and quoted == {key: found[key] for key in quoted}
-    page = paper.markdown("hpnet", joint=True)
+    page = paper.markdown("hpnet", "interaction")
     assert "INTERACTION validation set" in page and "| FSN | 0.0064/0.0066 |" in page and "Table 2" not in page
-    assert paper.markdown("hivt").count("\n| ") == (1 + 3) + (1 + 4)  # header and rows, Table 1 and 2 and paper.markdown("example", joint=True) == ""
+    assert paper.markdown("hivt").count("\n| ") == (1 + 3) + (1 + 4)  # header and rows, Table 1 and 2
+    assert paper.markdown("example", "interaction") == "" and paper.markdown("hivt", "argoverse2") == ""
+    assert paper.dataset_of({"format": "argoverse1", "metrics": "joint"}) == "argoverse1"  # the data decides
+    assert paper.dataset_of({"metrics": "joint"}) == "interaction"  # a results.json of an earlier version

@@ -47,7 +47,7 @@ let k=0;function draw(){const s=scenes[k];ctx.clearRect(0,0,canvas.width,canvas.
 const ok=p=>p&&typeof p[0]==='number'&&typeof p[1]==='number';
 const seen=(tracks,valid)=>tracks.map((t,a)=>t.filter((p,i)=>valid[a][i]));
 const mine=(tracks,valid)=>seen(tracks,valid).filter((t,a)=>s.focal[a]).flat();
-const pts=[...mine(s.history,s.history_valid),...mine(s.future,s.valid)].filter(ok);
+const pts=[...(s.history?mine(s.history,s.history_valid):[]),...mine(s.future,s.valid)].filter(ok);
 const xs=pts.map(p=>p[0]),ys=pts.map(p=>p[1]),pad=25;
 const x0=Math.min(...xs)-pad,x1=Math.max(...xs)+pad,y0=Math.min(...ys)-pad,y1=Math.max(...ys)+pad;
 const sc=0.92*Math.min(canvas.width/(x1-x0||1),canvas.height/(y1-y0||1));
@@ -55,8 +55,8 @@ const tx=p=>[canvas.width/2+(p[0]-(x0+x1)/2)*sc,canvas.height/2-(p[1]-(y0+y1)/2)
 function line(points,color,width,alpha){const q=points.filter(ok);if(q.length<2)return;drawn++;
 ctx.globalAlpha=alpha;ctx.strokeStyle=color;ctx.lineWidth=width;ctx.beginPath();q.forEach((p,i)=>{const t=tx(p);
 i?ctx.lineTo(t[0],t[1]):ctx.moveTo(t[0],t[1]);});ctx.stroke();ctx.globalAlpha=1;}
-s.lanes.forEach(l=>line(l,'#bbb',1,1));
-seen(s.history,s.history_valid).forEach((h,a)=>line(h,'#2b6cb0',s.focal[a]?2.5:1,1));
+(s.lanes||[]).forEach(l=>line(l,'#bbb',1,1));
+if(s.history)seen(s.history,s.history_valid).forEach((h,a)=>line(h,'#2b6cb0',s.focal[a]?2.5:1,1));
 seen(s.future,s.valid).forEach((f,a)=>line(f,'#2f855a',s.focal[a]?2.5:1,1));
 const sets=Object.assign({},s.modes||{});if(s.traj)sets[s.model||'FSN']={traj:s.traj,probs:s.probs};
 Object.keys(sets).forEach(name=>{if(!shown(name))return;const m=sets[name];m.traj.forEach((modes,a)=>{
@@ -321,7 +321,7 @@ def render(run_dir: Path, out_dir: Path | None = None) -> str:
         body.append('<p class="missing">no results: stage eval has not run (fsn run finishes it)</p>')
     else:
         results = load_results(results_path)
-        quoted = paper.markdown(results["meta"]["adapter"], results["meta"].get("metrics") == "joint")
+        quoted = paper.markdown(results["meta"]["adapter"], paper.dataset_of(results["meta"]))
         body += ["<h2>Table 1</h2>", markdown_html(table1(results)[0]), markdown_html(intervals(results)[0]),
                  "<h3>The paper's numbers (quoted, not measured)</h3>",
                  markdown_html(quoted) if quoted else '<p class="missing">the paper reports none for this backbone '

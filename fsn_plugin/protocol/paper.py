@@ -55,12 +55,19 @@ TABLE2 = {  # backbone -> (score, KL) -> FDE/ADE/MR at 30 steps; the paper gives
 }
 
 
-def markdown(backbone: str, joint: bool = False) -> str:
-    """The paper's Table 1 (and Table 2) rows for ``backbone`` as Markdown, on Argoverse 1 or, ``joint``, on
-    INTERACTION; '' if the paper has none."""
-    rows = (TABLE1_INTERACTION if joint else TABLE1).get(backbone)
+def dataset_of(meta: dict) -> str:
+    """The dataset a run's tables read (``meta["format"]``; for a ``results.json`` of an earlier version,
+    INTERACTION where its metrics are joint, else Argoverse 1)."""
+    return meta.get("format") or ("interaction" if meta.get("metrics") == "joint" else "argoverse1")
+
+
+def markdown(backbone: str, dataset: str = "argoverse1") -> str:
+    """The paper's Table 1 (and Table 2) rows for ``backbone`` on ``dataset`` (``argoverse1`` or
+    ``interaction``) as Markdown; '' if the paper has none."""
+    rows = {"argoverse1": TABLE1, "interaction": TABLE1_INTERACTION}.get(dataset, {}).get(backbone)
     if rows is None:
         return ""
+    joint = dataset == "interaction"
     where = ("INTERACTION validation set (quoted from its Table 1, not measured here; its two joint cells per "
              "horizon, FDE/ADE in its header's order and in its own units: not comparable with metres measured "
              "on other data)") if joint else \

@@ -240,7 +240,7 @@ def write_all(results: dict, name: str, out_dir: Path, plots_on: bool, manifest=
     ci, ci_rows = intervals(results)
     header = _header(results)
     joint = results["meta"].get("metrics") == "joint"
-    quoted = paper.markdown(results["meta"]["adapter"], joint)
+    quoted = paper.markdown(results["meta"]["adapter"], paper.dataset_of(results["meta"]))
     warning = base_model_check(results)
     if warning:
         log(warning.replace("**", ""))

@@ -186,7 +186,8 @@ class PaperProtocol:
                 "table_horizons": cfg["horizons"]["table"], "label_horizons": cfg["horizons"]["labels"],
                 "labels_source": cfg["labels"]["source"], "cv_window": window,
                 "it_model_of": {h: int(round_up(torch.tensor([h]), it)[0]) for h in cfg["horizons"]["table"]},
-                "seeds": run.seeds, "ablation_seeds": self.ablation_seeds, "metrics": eval_metrics(cfg)}
+                "seeds": run.seeds, "ablation_seeds": self.ablation_seeds, "metrics": eval_metrics(cfg),
+                "format": cfg["data"]["format"]}
 
     def results(self, models: dict, columns: dict[str, np.ndarray], split: str) -> dict:
         """``results.json``'s content but the figures: meta, the tables' summary, the convergence gate (IR
